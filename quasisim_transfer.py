@@ -10,14 +10,29 @@ Writes runs/<run>/transfer.pt, the input of residual_train.py and mpc_track.py.
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import glob
+import hashlib
+import importlib.util
 import json
 import os
+import pathlib
+import pickle
 import sys
 import time
+import warnings
+import zipfile
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.spatial
+import scipy.spatial.transform
 import torch
+import trimesh
 import tyro
 
 
@@ -34,6 +49,14 @@ class Args:
     """demo-v1 .npz, a DexMV folder, a TACO .pkl, a MediaPipe .pkl, or synthetic:TASK:OBJECT"""
     frames: str | None = None
     """window START:END of the demo's frames (python slice semantics)"""
+    list_demos: bool = False
+    """print the demos that exist (synthetic TASK:OBJECT pairs, real recordings beside the repo) and exit"""
+    export_demo: str | None = None
+    """write the loaded (converted, windowed) demo as demo-v1 .npz to this path and exit"""
+    render_demo: str | None = None
+    """draw the loaded demo (hand skeleton / points, object mesh) into this .mp4 and exit"""
+    mano_dir: str | None = None
+    """folder with MANO_RIGHT.pkl, only for GRAB / ARCTIC clips (default: $MANO_DIR)"""
 
     # ---- hand (H-hands) ----
     hand: str = "shadow"
@@ -44,8 +67,1168 @@ class Args:
 
 # ==== DEMONSTRATIONS ====
 
+# Demo-v1 files (DESIGN.md §3) and converters from every supported source into them. All converters end in one world
+# convention: SI units, z up, gravity -z and, for clips with an object, the object resting on the support plane z = 0
+# at frame 0 (its lowest vertex touches z = 0, its origin is above the world origin).
+
+DEMO_FORMAT = "demo-v1"
+DEMO_REQUIRED_KEYS = ("format", "fps", "hand_keypoints", "source")
+DEMO_OBJECT_KEYS = ("object_pos", "object_quat", "object_vertices", "object_faces")
+DEMO_OPTIONAL_KEYS = ("hand_points", *DEMO_OBJECT_KEYS)
+# parent of each of the 21 keypoints (MANO/MediaPipe order); bone i runs HAND_PARENTS[i] -> i for i >= 1
+HAND_PARENTS = (0, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19)
+FINGERTIPS = (4, 8, 12, 16, 20)
+# wrist -> middle fingertip along the keypoint chain: adults measure ~0.16-0.21 m; outside this the units or the
+# joint order are wrong
+HAND_LENGTH_RANGE_M = (0.10, 0.30)
+MAX_BONE_M = 0.15
+QUAT_UNIT_TOL = 1e-3
+DEXMV_POOR_FRAMES = 10  # the DexMV folder's first estimates are poor (data README): the converted clip starts after
+DEXMV_FPS = 30.0  # not stated by the source (video); 30 fps is the usual camera rate
+TACO_FPS = 30.0
+MEDIAPIPE_FPS = 30.0
+MANO_TIP_VERTICES = (745, 317, 444, 556, 673)  # thumb, index, middle, ring, little: fingertip vertices of MANO topology
+# Where the other joints sit along a finger, as multiples of the geodesic distance from its fingertip vertex to its
+# web (the crotch between it and its neighbour finger, found topologically: the vertex minimising the larger of the two
+# tips' geodesic distances). The palmar web lies about mid proximal phalanx, so with MANO-like phalanx proportions
+# (distal+pad : middle : proximal ~ 24 : 22 : 33 mm for the index finger) the DIP, PIP and MCP rings sit at 0.38, 0.74
+# and 1.26 web distances. The thumb's web spans its metacarpal: IP at 0.385, MCP at 0.7 of it; its CMC lies on the
+# segment thumb MCP -> wrist, MANO_THUMB_CMC_FRACTION of the way. Measured against the MANO-fitted DexMV clip the
+# resulting bones are human (see tests/test_demos.py::test_real_clip_measurements).
+MANO_RING_AT_WEB = {"dip": 0.38, "pip": 0.74, "mcp": 1.26, "thumb_ip": 0.385, "thumb_mcp": 0.7}
+MANO_THUMB_CMC_FRACTION = 0.45
+MANO_RING_SIGMA_M = 0.003  # Gaussian width of a "vertex ring" in geodesic distance
+# webs each finger's distance is averaged over (pairs of fingers: 0 thumb ... 4 little)
+MANO_FINGER_WEBS = (((0, 1),), ((1, 2),), ((1, 2), (2, 3)), ((2, 3), (3, 4)), ((3, 4),))
+
+
+class InputError(Exception):
+    """Bad user input (a file, a field, an option): main prints the message and exits with code 2."""
+
+
+@dataclass
+class Demo:
+    """A human hand(-object) clip in the world frame (z up, metres, quaternions w x y z); see DESIGN.md §3."""
+
+    fps: float
+    hand_keypoints: np.ndarray  # (T, 21, 3) float32
+    hand_points: np.ndarray | None = None  # (T, P, 3) float32
+    object_pos: np.ndarray | None = None  # (T, 3) float32
+    object_quat: np.ndarray | None = None  # (T, 4) float32, w x y z
+    object_vertices: np.ndarray | None = None  # (V, 3) float32, object frame
+    object_faces: np.ndarray | None = None  # (F, 3) int32
+    source: str = ""
+    path: str = ""
+
+    @property
+    def has_object(self) -> bool:
+        return self.object_pos is not None
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.hand_keypoints.shape[0])
+
+
+def quat_to_mat_np(q: np.ndarray) -> np.ndarray:
+    """(..., 4) w x y z -> (..., 3, 3); q need not be normalised."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def mat_to_quat_np(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation -> (..., 4) unit quaternion w x y z with w >= 0 (Shepperd's method, branch-free)."""
+    R = np.asarray(R, dtype=np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    # the four candidate solutions; pick per element the one with the largest, well-conditioned denominator
+    cand = np.stack(
+        [
+            np.stack([1 + m00 + m11 + m22, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                      R[..., 1, 0] - R[..., 0, 1]], -1),
+            np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
+                      R[..., 0, 2] + R[..., 2, 0]], -1),
+            np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,
+                      R[..., 1, 2] + R[..., 2, 1]], -1),
+            np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
+                      1 - m00 - m11 + m22], -1),
+        ],
+        -2,
+    )
+    diag = np.stack([cand[..., 0, 0], cand[..., 1, 1], cand[..., 2, 2], cand[..., 3, 3]], -1)
+    best = np.take_along_axis(cand, np.argmax(diag, -1)[..., None, None], -2)[..., 0, :]
+    q = best / np.linalg.norm(best, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def bone_lengths(keypoints: np.ndarray) -> np.ndarray:
+    """(..., 21, 3) -> (..., 20) lengths of the bones HAND_PARENTS[i] -> i."""
+    kp = np.asarray(keypoints)
+    return np.linalg.norm(kp[..., 1:, :] - kp[..., list(HAND_PARENTS[1:]), :], axis=-1)
+
+
+def hand_length(keypoints: np.ndarray) -> float:
+    """Median over frames of the wrist -> middle-fingertip chain length (keypoints 0-9-10-11-12), metres."""
+    b = bone_lengths(keypoints)
+    return float(np.median(b[..., [8, 9, 10, 11]].sum(-1)))
+
+
+def _check_array(where: str, name: str, x, shape: tuple, kind: str) -> None:
+    """shape: ints or None (any); kind: 'f' floating or 'i' integer. Raises InputError naming the field."""
+    if not isinstance(x, np.ndarray):
+        raise InputError(f"{where}: {name}: expected a numpy array, got {type(x).__name__}")
+    ok_kind = x.dtype.kind == "f" if kind == "f" else x.dtype.kind in "iu"
+    if not ok_kind:
+        raise InputError(f"{where}: {name}: expected {'float' if kind == 'f' else 'integer'} values, got {x.dtype}")
+    if x.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, x.shape, strict=True)):
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise InputError(f"{where}: {name}: expected shape {want}, got {tuple(x.shape)}")
+    if kind == "f" and not np.isfinite(x).all():
+        raise InputError(f"{where}: {name}: {int((~np.isfinite(x)).sum())} non-finite values (NaN or inf)")
+
+
+def validate_demo(demo: Demo) -> None:
+    """Raises InputError naming the file and the field if `demo` breaks DESIGN.md §3 (shapes, dtypes, finite values,
+    unit quaternions, a plausible hand size, a non-empty unbroken mesh)."""
+    where = demo.path or demo.source or "demo"
+    if not isinstance(demo.fps, int | float | np.number) or not np.isfinite(demo.fps) or not 0 < demo.fps <= 1000:
+        raise InputError(f"{where}: fps: expected a frame rate in (0, 1000], got {demo.fps!r}")
+    if not isinstance(demo.source, str):
+        raise InputError(f"{where}: source: expected a string, got {type(demo.source).__name__}")
+    _check_array(where, "hand_keypoints", demo.hand_keypoints, (None, 21, 3), "f")
+    T = demo.hand_keypoints.shape[0]
+    if T < 2:
+        raise InputError(f"{where}: hand_keypoints: a clip needs at least 2 frames, got {T}")
+    length = hand_length(demo.hand_keypoints)
+    if not HAND_LENGTH_RANGE_M[0] <= length <= HAND_LENGTH_RANGE_M[1]:
+        raise InputError(
+            f"{where}: hand_keypoints: implausible hand size: wrist-to-middle-tip {length * 100:.1f} cm (expected "
+            f"{HAND_LENGTH_RANGE_M[0] * 100:.0f}-{HAND_LENGTH_RANGE_M[1] * 100:.0f} cm; metres and MANO joint order?)"
+        )
+    longest = float(bone_lengths(demo.hand_keypoints).max())
+    if longest > MAX_BONE_M:
+        raise InputError(f"{where}: hand_keypoints: a bone is {longest * 100:.1f} cm long in some frame (max "
+                         f"{MAX_BONE_M * 100:.0f} cm): broken keypoints")
+    if demo.hand_points is not None:
+        _check_array(where, "hand_points", demo.hand_points, (T, None, 3), "f")
+        if demo.hand_points.shape[1] == 0:
+            raise InputError(f"{where}: hand_points: no points")
+    present = [k for k in DEMO_OBJECT_KEYS if getattr(demo, k) is not None]
+    if present and len(present) != len(DEMO_OBJECT_KEYS):
+        missing = sorted(set(DEMO_OBJECT_KEYS) - set(present))
+        raise InputError(f"{where}: {missing[0]}: missing (an object needs all of {', '.join(DEMO_OBJECT_KEYS)})")
+    if not present:
+        return
+    _check_array(where, "object_pos", demo.object_pos, (T, 3), "f")
+    _check_array(where, "object_quat", demo.object_quat, (T, 4), "f")
+    norm_err = np.abs(np.linalg.norm(demo.object_quat.astype(np.float64), axis=-1) - 1)
+    if norm_err.max() > QUAT_UNIT_TOL:
+        i = int(norm_err.argmax())
+        raise InputError(f"{where}: object_quat: not unit at frame {i} (|q| = {1 + norm_err[i]:.4f}; w x y z)")
+    _check_array(where, "object_vertices", demo.object_vertices, (None, 3), "f")
+    _check_array(where, "object_faces", demo.object_faces, (None, 3), "i")
+    V, F = len(demo.object_vertices), len(demo.object_faces)
+    if V < 4 or F < 4:
+        raise InputError(f"{where}: object_vertices/object_faces: empty mesh ({V} vertices, {F} faces; need >= 4)")
+    if demo.object_faces.min() < 0 or demo.object_faces.max() >= V:
+        raise InputError(f"{where}: object_faces: vertex indices outside [0, {V}) (broken mesh)")
+    extent = float(np.ptp(demo.object_vertices, axis=0).max())
+    if not 1e-3 <= extent <= 2.0:
+        raise InputError(f"{where}: object_vertices: object size {extent:.4g} m outside [0.001, 2] m (units?)")
+    tri = demo.object_vertices.astype(np.float64)[demo.object_faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
+    if (area > 1e-12).sum() < 4:
+        raise InputError(f"{where}: object_faces: fewer than 4 non-degenerate faces (broken mesh)")
+
+
+def save_demo(demo: Demo, path: str) -> None:
+    """Validate and write a demo-v1 .npz atomically (temporary file in the same folder, then rename)."""
+    validate_demo(demo)
+    arrays = {"format": np.array(DEMO_FORMAT), "fps": np.array(float(demo.fps)), "source": np.array(demo.source),
+              "hand_keypoints": demo.hand_keypoints.astype(np.float32)}
+    if demo.hand_points is not None:
+        arrays["hand_points"] = demo.hand_points.astype(np.float32)
+    if demo.has_object:
+        arrays.update(object_pos=demo.object_pos.astype(np.float32), object_quat=demo.object_quat.astype(np.float32),
+                      object_vertices=demo.object_vertices.astype(np.float32),
+                      object_faces=demo.object_faces.astype(np.int32))
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_npz(path: str, mano_dir: str | None = None) -> Demo:
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:
+        raise InputError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise InputError(f"{path}: not an .npz archive (a single array?)")
+    with z:
+        keys = set(z.files)
+        if {"rhand", "object", "framerate"} <= keys:
+            return _convert_grab(path, mano_dir)
+        missing = [k for k in DEMO_REQUIRED_KEYS if k not in keys]
+        if missing:
+            raise InputError(f"{path}: {missing[0]}: missing key (a demo-v1 file has {', '.join(DEMO_REQUIRED_KEYS)})")
+        extra = sorted(keys - set(DEMO_REQUIRED_KEYS) - set(DEMO_OPTIONAL_KEYS))
+        if extra:
+            raise InputError(f"{path}: {extra[0]}: unknown key (demo-v1 allows {', '.join(DEMO_REQUIRED_KEYS)}, "
+                             f"{', '.join(DEMO_OPTIONAL_KEYS)})")
+        a = {}
+        for k in keys:
+            try:
+                a[k] = z[k]
+            except Exception as e:
+                raise InputError(f"{path}: {k}: unreadable ({type(e).__name__}: {e})") from None
+    for k in ("format", "source"):
+        if a[k].shape != () or a[k].dtype.kind != "U":
+            raise InputError(f"{path}: {k}: expected a string, got {a[k].dtype} array of shape {a[k].shape}")
+    if str(a["format"]) != DEMO_FORMAT:
+        raise InputError(f"{path}: format: expected {DEMO_FORMAT!r}, got {str(a['format'])!r}")
+    if a["fps"].shape != () or a["fps"].dtype.kind not in "fiu":
+        raise InputError(f"{path}: fps: expected a number, got {a['fps'].dtype} array of shape {a['fps'].shape}")
+    # check dtypes before casting so integer keypoints or float faces are reported, not silently converted
+    for k, kind in [("hand_keypoints", "f"), ("hand_points", "f"), ("object_pos", "f"), ("object_quat", "f"),
+                    ("object_vertices", "f"), ("object_faces", "i")]:
+        if k in a:
+            _check_array(path, k, a[k], (None,) * a[k].ndim, kind)
+            a[k] = a[k].astype(np.float32 if kind == "f" else np.int32)
+    demo = Demo(fps=float(a["fps"]), hand_keypoints=a["hand_keypoints"], hand_points=a.get("hand_points"),
+                object_pos=a.get("object_pos"), object_quat=a.get("object_quat"),
+                object_vertices=a.get("object_vertices"), object_faces=a.get("object_faces"),
+                source=str(a["source"]), path=path)
+    validate_demo(demo)
+    return demo
+
+
+# numpy arrays, their dtypes and scalars; containers (dict, list, tuple, str, numbers) need no globals at all
+_PICKLE_ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
+                   ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
+                   ("numpy._core.multiarray", "scalar")}
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    def find_class(self, module, name):
+        if (module, name) in _PICKLE_ALLOWED:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refuses {module}.{name}: only numpy arrays and builtin containers are allowed")
+
+
+def restricted_unpickle(path: str, f=None):
+    """Unpickle a file (or the rest of an open binary file f) admitting numpy arrays and builtin containers only."""
+    try:
+        if f is not None:
+            return _NumpyOnlyUnpickler(f).load()
+        with open(path, "rb") as fh:
+            return _NumpyOnlyUnpickler(fh).load()
+    except Exception as e:
+        raise InputError(f"{path}: not a plain pickle of numpy arrays ({type(e).__name__}: {e})") from None
+
+
+def _load_npy_restricted(path: str):
+    """A .npy file; object arrays (pickled payloads) go through the restricted unpickler instead of allow_pickle."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = header(f)
+            if dtype.hasobject:
+                return restricted_unpickle(path, f)
+            f.seek(0)
+            return np.lib.format.read_array(f, allow_pickle=False)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"{path}: not a readable .npy file ({type(e).__name__}: {e})") from None
+
+
+def _rest_window(t: np.ndarray, tol: float = 0.01, min_frames: int = 5) -> slice:
+    """Frames from the start while the object stays within `tol` metres of where it started (it is resting)."""
+    start = np.median(t[:min_frames], axis=0)
+    moved = np.nonzero(np.linalg.norm(t - start, axis=-1) > tol)[0]
+    return slice(0, max(int(moved[0]) if len(moved) else len(t), min_frames))
+
+
+def _project_rotation(R: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(R)
+    return U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def support_frame(vertices, faces, R_obj, t_obj, hand_points, forward=(0.0, 0.0, 1.0)):
+    """World frame of a clip recorded in an arbitrary source frame, from the object's resting pose.
+
+    Gravity is not recorded, so it is estimated: the object rests on a plane at the start, so "down" in the object's
+    frame is one of its stable resting directions (trimesh.poses.compute_stable_poses on its mesh). Mapped through the
+    average resting pose into the source frame, each candidate defines a support plane under the object; the right
+    one has the whole recording (hand keypoints and the moving object, every frame) above it, so the candidate with
+    the most points above its plane (1 cm tolerance) wins, ties broken by stability. Returns (R_ws (3,3), o (3,),
+    info): world point = R_ws @ (p - o); world z is up, the plane is z = 0, the resting object's origin is above the
+    world origin, and world x is the source's `forward` axis made horizontal.
+    """
+    rest = _rest_window(t_obj)
+    R_rest = _project_rotation(R_obj[rest].mean(0))
+    t_rest = t_obj[rest].mean(0)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    poses, probs = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+    obj_world = np.einsum("tij,vj->tvi", R_obj, vertices[:: max(1, len(vertices) // 200)]) + t_obj[:, None]
+    pts = np.concatenate([hand_points.reshape(-1, 3), obj_world.reshape(-1, 3)])
+    best = None
+    for pose, prob in zip(poses, probs, strict=True):
+        if prob < 0.01:
+            continue
+        up = R_rest @ (pose[:3, :3].T @ np.array([0.0, 0.0, 1.0]))
+        h0 = float((vertices @ R_rest.T + t_rest).dot(up).min())
+        score = float((pts @ up >= h0 - 0.01).mean())
+        if best is None or score > best[0] + 1e-9:
+            best = (score, up, h0, float(prob))
+    if best is None:
+        raise InputError("object mesh: no stable resting pose found (broken mesh?)")
+    score, up, h0, prob = best
+    x = np.asarray(forward, dtype=np.float64)
+    x = x - x.dot(up) * up
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    x /= np.linalg.norm(x)
+    R_ws = np.stack([x, np.cross(up, x), up])
+    o = t_rest + (h0 - t_rest.dot(up)) * up
+    return R_ws, o, {"up_in_source": up.tolist(), "points_above_support": score, "rest_frames": rest.stop,
+                     "stable_pose_probability": prob}
+
+
+def _object_demo(fps, kp, hand_points, R_obj, t_obj, vertices, faces, source, path, forward=(0.0, 0.0, 1.0)):
+    """Move a clip from its source frame into the world frame of `support_frame` and make the Demo."""
+    pts = kp if hand_points is None else hand_points
+    R_ws, o, _ = support_frame(vertices, faces, R_obj, t_obj, pts, forward)
+
+    def to_world(p):
+        return ((p - o) @ R_ws.T).astype(np.float32)
+
+    return Demo(fps=fps, hand_keypoints=to_world(kp),
+                hand_points=None if hand_points is None else to_world(hand_points), object_pos=to_world(t_obj),
+                object_quat=mat_to_quat_np(R_ws @ R_obj).astype(np.float32),
+                object_vertices=vertices.astype(np.float32), object_faces=faces.astype(np.int32), source=source,
+                path=path)
+
+
+def _numbered(folder: str, prefix: str) -> dict[int, str]:
+    out = {}
+    for name in os.listdir(folder):
+        stem, ext = os.path.splitext(name)
+        if ext == ".npy" and stem.startswith(prefix) and stem[len(prefix):].isdigit():
+            out[int(stem[len(prefix):])] = os.path.join(folder, name)
+    return out
+
+
+def _load_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        mesh = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:
+        raise InputError(f"{path}: not a readable mesh ({type(e).__name__}: {e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"{path}: empty mesh")
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def _convert_dexmv(folder: str) -> Demo:
+    """DexMV-style folder: hand_pose/joints_N.npy (hand camera), object_pose/N.npy (pickled {'id': [R|t]}, object
+    camera), camera_extrinsics.json (hand_cam_to_object_cam), mesh/*.obj. Drops the first DEXMV_POOR_FRAMES."""
+    joints = _numbered(os.path.join(folder, "hand_pose"), "joints_")
+    poses = _numbered(os.path.join(folder, "object_pose"), "")
+    frames = sorted(set(joints) & set(poses))
+    if len(frames) < DEXMV_POOR_FRAMES + 2 or frames != list(range(frames[0], frames[0] + len(frames))):
+        raise InputError(f"{folder}: hand_pose/object_pose: need consecutive frames present in both, got "
+                         f"{len(joints)} joint and {len(poses)} pose files with {len(frames)} in common")
+    frames = frames[DEXMV_POOR_FRAMES:]
+    kp = []
+    for n in frames:
+        j = _load_npy_restricted(joints[n])
+        _check_array(joints[n], "joints", j, (21, 3), "f")
+        kp.append(j)
+    T_obj = []
+    for n in frames:
+        p = _load_npy_restricted(poses[n])
+        p = p.item() if isinstance(p, np.ndarray) and p.dtype.hasobject and p.shape == () else p
+        if not isinstance(p, dict) or len(p) != 1:
+            raise InputError(f"{poses[n]}: expected a dict with one object's [R|t], got {type(p).__name__}"
+                             + (f" with keys {sorted(p)}" if isinstance(p, dict) else ""))
+        Rt = next(iter(p.values()))
+        _check_array(poses[n], "object pose", Rt, (None, 4), "f")
+        if Rt.shape[0] not in (3, 4):
+            raise InputError(f"{poses[n]}: object pose: expected (3, 4) or (4, 4), got {Rt.shape}")
+        T_obj.append(np.vstack([Rt[:3], [0.0, 0.0, 0.0, 1.0]]))
+    ext_path = os.path.join(folder, "camera_extrinsics.json")
+    try:
+        with open(ext_path) as f:
+            E = np.array(json.load(f)["hand_cam_to_object_cam"], dtype=np.float64)
+    except Exception as e:
+        raise InputError(f"{ext_path}: hand_cam_to_object_cam: unreadable ({type(e).__name__}: {e})") from None
+    if E.shape != (4, 4) or not np.isfinite(E).all() or abs(np.linalg.det(E[:3, :3]) - 1) > 1e-2:
+        raise InputError(f"{ext_path}: hand_cam_to_object_cam: expected a finite 4x4 rigid transform")
+    meshes = sorted(glob.glob(os.path.join(folder, "mesh", "*.obj")))
+    if len(meshes) != 1:
+        raise InputError(f"{folder}/mesh: expected exactly one .obj object mesh, found {len(meshes)}")
+    vertices, faces = _load_mesh(meshes[0])
+    T_hand = np.linalg.inv(E) @ np.stack(T_obj)  # object pose in the hand camera (data README)
+    R = np.stack([_project_rotation(r) for r in T_hand[:, :3, :3]])
+    source = (f"dexmv:{os.path.basename(os.path.normpath(folder))} files {frames[0]}..{frames[-1]} "
+              f"(fps {DEXMV_FPS:g} assumed)")
+    # world x follows the camera's optical axis (+z of an OpenCV camera) made horizontal
+    return _object_demo(DEXMV_FPS, np.stack(kp).astype(np.float64), None, R, T_hand[:, :3, 3], vertices, faces,
+                        source, folder)
+
+
+def mano_keypoints_from_vertices(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """21 MANO-order keypoints from posed MANO-topology vertices (T, 778, 3) without the MANO model.
+
+    Wrist = centroid of the mesh's open wrist boundary. Tips = the MANO_TIP_VERTICES. Other joints = centroids of
+    "vertex rings" around the finger: vertices weighted by a Gaussian (MANO_RING_SIGMA_M) in geodesic distance from
+    the fingertip vertex, at the distances MANO_RING_AT_WEB (see there). Geodesics run over the mesh's edge graph with
+    frame-averaged edge lengths, so each joint is one fixed vertex weighting for the whole clip."""
+    T, V, _ = verts.shape
+    if V != 778 or faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= V:
+        raise InputError(f"hand_verts/hand_faces: expected MANO topology (778 vertices), got {V} vertices and faces "
+                         f"{faces.shape}")
+    edges_all = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
+    edges, count = np.unique(edges_all, axis=0, return_counts=True)
+    length = np.linalg.norm(verts[:, edges[:, 0]] - verts[:, edges[:, 1]], axis=-1).mean(0)
+    graph = scipy.sparse.coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(V, V)).tocsr()
+    geo = scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=list(MANO_TIP_VERTICES))
+    web = {pair: int(np.maximum(geo[pair[0]], geo[pair[1]]).argmin()) for pair in sum(MANO_FINGER_WEBS, ())}
+
+    def ring(f, at):
+        s = at * np.mean([geo[f, web[pair]] for pair in MANO_FINGER_WEBS[f]])
+        w = np.exp(-0.5 * ((geo[f] - s) / MANO_RING_SIGMA_M) ** 2)
+        return np.einsum("v,tvc->tc", w / w.sum(), verts)
+
+    kp = np.zeros((T, 21, 3))
+    kp[:, 0] = verts[:, np.unique(edges[count == 1])].mean(1)  # wrist: the boundary edges (one face each)
+    kp[:, list(FINGERTIPS)] = verts[:, list(MANO_TIP_VERTICES)]
+    kp[:, 3], kp[:, 2] = ring(0, MANO_RING_AT_WEB["thumb_ip"]), ring(0, MANO_RING_AT_WEB["thumb_mcp"])
+    kp[:, 1] = kp[:, 2] + MANO_THUMB_CMC_FRACTION * (kp[:, 0] - kp[:, 2])
+    for f in range(1, 5):
+        for k, joint in enumerate(("mcp", "pip", "dip")):
+            kp[:, 4 * f + 1 + k] = ring(f, MANO_RING_AT_WEB[joint])
+    return kp
+
+
+def _convert_taco(path: str, d: dict) -> Demo:
+    """TACO/GeneOH pickle: posed MANO vertices + object poses (object-to-world) and the object mesh (posed)."""
+    want = {"hand_verts": (None, 778, 3), "hand_faces": (None, 3), "obj_pose": (None, 4, 4),
+            "obj_verts": (None, None, 3), "obj_faces": (None, 3)}
+    for k, shape in want.items():
+        if k not in d:
+            raise InputError(f"{path}: {k}: missing (a TACO pickle has {', '.join(want)})")
+        _check_array(path, k, d[k], shape, "i" if k.endswith("faces") else "f")
+    verts = d["hand_verts"].astype(np.float64)
+    pose = d["obj_pose"].astype(np.float64)
+    T = len(verts)
+    if len(pose) != T or len(d["obj_verts"]) != T:
+        raise InputError(f"{path}: obj_pose/obj_verts: {len(pose)}/{len(d['obj_verts'])} frames, hand_verts has {T}")
+    R = np.stack([_project_rotation(r) for r in pose[:, :3, :3]])
+    t = pose[:, :3, 3]
+    # the object's own-frame mesh, recovered from frame 0 (world = R v + t); check it explains every frame
+    local = (d["obj_verts"][0].astype(np.float64) - t[0]) @ R[0]
+    err = np.abs(np.einsum("tij,vj->tvi", R, local) + t[:, None] - d["obj_verts"]).max()
+    if err > 1e-3:
+        raise InputError(f"{path}: obj_pose: does not reproduce obj_verts (max error {err * 1000:.1f} mm)")
+    kp = mano_keypoints_from_vertices(verts, d["hand_faces"].astype(np.int64))
+    source = f"taco:{os.path.basename(path)} (keypoints from MANO vertices by vertex rings)"
+    return _object_demo(TACO_FPS, kp, verts, R, t, local, d["obj_faces"].astype(np.int64), source, path,
+                        forward=(1.0, 0.0, 0.0))
+
+
+def _convert_mediapipe(path: str, frames: list) -> Demo:
+    """MediaPipe world landmarks (list of (21, 3)): hand only, kept in the source's wrist-centred frame (no object,
+    so nothing defines gravity)."""
+    for i, f in enumerate(frames):
+        _check_array(f"{path}[{i}]", "landmarks", f, (21, 3), "f")
+    return Demo(fps=MEDIAPIPE_FPS, hand_keypoints=np.stack(frames).astype(np.float32),
+                source=f"mediapipe:{os.path.basename(path)} (fps {MEDIAPIPE_FPS:g} assumed, source frame)", path=path)
+
+
+def _need_mano(path: str, dataset: str, mano_dir: str | None, flat_hand_mean: bool):
+    """GRAB and ARCTIC store MANO parameters: they need the smplx package and the (separately licensed) MANO files."""
+    missing = []
+    if importlib.util.find_spec("smplx") is None:
+        missing.append("the smplx package (pip install smplx)")
+    mano_dir = mano_dir or os.environ.get("MANO_DIR")
+    if not mano_dir or not os.path.isfile(os.path.join(mano_dir, "MANO_RIGHT.pkl")):
+        missing.append("the MANO model files (MANO_RIGHT.pkl from mano.is.tue.mpg.de, in $MANO_DIR)")
+    if missing:
+        raise InputError(f"{path}: {dataset} clips store MANO parameters; converting them needs "
+                         + " and ".join(missing) + "; neither ships with this project")
+    import smplx  # optional dependency, only for GRAB/ARCTIC
+
+    return smplx.create(mano_dir, "mano", is_rhand=True, use_pca=False, flat_hand_mean=flat_hand_mean)
+
+
+# smplx's 16 MANO joints are wrist, index 1-3, middle 1-3, little 1-3, ring 1-3, thumb 1-3; tips (-1) are vertices
+MANO_JOINT_TO_KEYPOINT = (0, 13, 14, 15, -1, 1, 2, 3, -1, 4, 5, 6, -1, 10, 11, 12, -1, 7, 8, 9, -1)
+
+
+def _mano_keypoints(layer, global_orient, hand_pose, transl, betas=None):
+    """MANO forward pass -> (keypoints (T, 21, 3) in MANO/MediaPipe order, vertices (T, 778, 3))."""
+    n = len(global_orient)
+    betas = None if betas is None else torch.as_tensor(betas, dtype=torch.float32).reshape(1, 10).repeat(n, 1)
+    out = layer(global_orient=torch.as_tensor(global_orient, dtype=torch.float32).reshape(n, 3),
+                hand_pose=torch.as_tensor(hand_pose, dtype=torch.float32).reshape(n, 45),
+                transl=torch.as_tensor(transl, dtype=torch.float32).reshape(n, 3),
+                betas=betas)
+    verts = out.vertices.detach().numpy().astype(np.float64)
+    kp = out.joints.detach().numpy().astype(np.float64)[:, np.maximum(MANO_JOINT_TO_KEYPOINT, 0)]
+    kp[:, list(FINGERTIPS)] = verts[:, list(MANO_TIP_VERTICES)]
+    return kp, verts
+
+
+def _convert_grab(path: str, mano_dir: str | None = None) -> Demo:
+    """GRAB sequence (grab/sN/<seq>.npz of pickled dicts, GRAB root two folders up): right-hand MANO parameters
+    (flat hand mean, average shape: the subject's vtemp is not applied) and the object's axis-angle + translation."""
+    layer = _need_mano(path, "GRAB", mano_dir, flat_hand_mean=True)
+    with zipfile.ZipFile(path) as zf:
+        def member(name):
+            with zf.open(name + ".npy") as f:
+                version = np.lib.format.read_magic(f)
+                (np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0)(f)
+                return restricted_unpickle(f"{path}:{name}", f).item()
+
+        rhand, obj = member("rhand"), member("object")
+        fps = float(np.load(path, allow_pickle=False)["framerate"])
+    p = rhand["params"]
+    kp, verts = _mano_keypoints(layer, p["global_orient"], p["fullpose"], p["transl"])
+    grab_root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(path))))
+    vertices, faces = _load_mesh(os.path.join(grab_root, obj["object_mesh"]))
+    R = scipy.spatial.transform.Rotation.from_rotvec(obj["params"]["global_orient"]).as_matrix()
+    return _object_demo(fps, kp, verts, R, np.asarray(obj["params"]["transl"], np.float64), vertices, faces,
+                        f"grab:{os.path.basename(path)}", path)
+
+
+def _convert_arctic(path: str, mano_dir: str | None = None) -> Demo:
+    """ARCTIC raw sequence: <seq>.mano.npy (pickled {'right': {rot, pose, trans, shape}}) with <seq>.object.npy
+    ((T, 7): articulation, axis-angle, translation in mm) beside it; the articulated object is taken as rigid (its
+    top part's articulation is not represented in demo-v1) and its mesh is looked up as meta/object_vtemp/<name>/
+    mesh.obj under the ARCTIC data root (raw_seqs/sNN/ two folders up)."""
+    layer = _need_mano(path, "ARCTIC", mano_dir, flat_hand_mean=False)
+    mano = _load_npy_restricted(path)
+    mano = mano.item() if isinstance(mano, np.ndarray) and mano.dtype.hasobject else mano
+    r = mano["right"]
+    kp, verts = _mano_keypoints(layer, r["rot"], r["pose"], r["trans"], r["shape"])
+    obj = _load_npy_restricted(path.replace(".mano.npy", ".object.npy")).astype(np.float64)
+    name = os.path.basename(path).split("_")[0]
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(path))))
+    vertices, faces = _load_mesh(os.path.join(root, "meta", "object_vtemp", name, "mesh.obj"))
+    R = scipy.spatial.transform.Rotation.from_rotvec(obj[:, 1:4]).as_matrix()
+    return _object_demo(30.0, kp, verts, R, obj[:, 4:7] / 1000.0, vertices / 1000.0, faces,
+                        f"arctic:{os.path.basename(path)}", path)
+
+
+def parse_frames(frames: str, n: int, where: str = "--frames") -> slice:
+    """'START:END' (python slice semantics, either side may be empty or negative) -> slice with >= 2 frames."""
+    parts = frames.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        start, end = (int(p) if p.strip() else None for p in parts)
+    except ValueError:
+        raise InputError(f"{where}: expected START:END (integers, python slice), got {frames!r}") from None
+    sl = slice(start, end)
+    if len(range(*sl.indices(n))) < 2:
+        raise InputError(f"{where}: {frames!r} selects {len(range(*sl.indices(n)))} of the clip's {n} frames "
+                         f"(need >= 2)")
+    return sl
+
+
+def window_demo(demo: Demo, sl: slice, label: str) -> Demo:
+    """The frames `sl` of a demo (same world frame; the table stays where the object rested in the full clip)."""
+    def cut(x):
+        return None if x is None else x[sl]
+
+    out = Demo(fps=demo.fps, hand_keypoints=demo.hand_keypoints[sl], hand_points=cut(demo.hand_points),
+               object_pos=cut(demo.object_pos), object_quat=cut(demo.object_quat),
+               object_vertices=demo.object_vertices, object_faces=demo.object_faces,
+               source=f"{demo.source} frames {label}", path=demo.path)
+    validate_demo(out)
+    return out
+
+
+def load_demo(spec: str, frames: str | None = None, mano_dir: str | None = None) -> Demo:
+    """A demo-v1 .npz, a DexMV folder, a TACO .pkl, a MediaPipe .pkl, a GRAB .npz / ARCTIC .mano.npy (with smplx and
+    MANO files), or "synthetic:TASK:OBJECT"; validated, then cut to `frames` ("START:END")."""
+    if not os.path.exists(spec):
+        raise InputError(f"{spec}: no such file or folder")
+    elif os.path.isdir(spec):
+        if not (os.path.isdir(os.path.join(spec, "hand_pose")) and os.path.isdir(os.path.join(spec, "object_pose"))):
+            raise InputError(f"{spec}: a folder demo must be DexMV-style (hand_pose/, object_pose/, "
+                             f"camera_extrinsics.json, mesh/)")
+        demo = _convert_dexmv(spec)
+    elif spec.endswith(".mano.npy"):
+        demo = _convert_arctic(spec, mano_dir)
+    elif spec.endswith(".npz"):
+        demo = _load_npz(spec, mano_dir)
+    elif spec.endswith(".pkl"):
+        d = restricted_unpickle(spec)
+        if isinstance(d, dict) and "hand_verts" in d:
+            demo = _convert_taco(spec, d)
+        elif isinstance(d, list) and d and all(isinstance(x, np.ndarray) for x in d):
+            demo = _convert_mediapipe(spec, d)
+        else:
+            raise InputError(f"{spec}: unrecognised pickle (expected a TACO dict with hand_verts or a MediaPipe list "
+                             f"of (21, 3) arrays), got {type(d).__name__}")
+    else:
+        raise InputError(f"{spec}: unknown demo type (expected .npz, .pkl, .mano.npy, a DexMV folder or "
+                         f"synthetic:TASK:OBJECT)")
+    validate_demo(demo)
+    return demo if frames is None else window_demo(demo, parse_frames(frames, demo.num_frames), frames)
+
 
 # ==== HANDS ====
+
+HAND_NAMES = ("shadow", "eyesight", "human")
+ROOT_JOINTS = ("root_x", "root_y", "root_z", "root_rx", "root_ry", "root_rz")
+DIGITS = ("thumb", "index", "middle", "ring", "little")
+# seed eq. 3: five fingertips + three wrist points (wrist, index MCP, little MCP), human keypoint indices
+TRACK_SITES = tuple(f"kp_tip_{d}" for d in DIGITS) + ("kp_wrist_0", "kp_wrist_1", "kp_wrist_2")
+TRACK_HUMAN_INDEX = (4, 8, 12, 16, 20, 0, 5, 17)
+# the human hand's 21 sites, in DESIGN.md §3 order (wrist 0, thumb 1-4, index 5-8, ..., tips 4, 8, 12, 16, 20)
+HUMAN_KEYPOINT_SITES = tuple(f"hkp_{i:02d}" for i in range(21))
+ASSETS_DIR = pathlib.Path(__file__).resolve().parent / "assets"
+
+
+@dataclass
+class Hand:
+    """A floating MJCF hand (DESIGN.md §4): qpos[0:6] = root_x, root_y, root_z, root_rx, root_ry, root_rz, then
+    finger joints; position actuators act_<joint> in joint order (ctrl = joint targets, see `hand_ctrl`)."""
+
+    name: str
+    spec_xml: str  # MJCF text; meshes (shadow) by absolute path into the installed gymnasium-robotics package
+    joint_names: list[str]
+    joint_range: np.ndarray  # (nq, 2); +-inf where the model leaves a joint unlimited
+    keypoint_sites: list[str]  # tracked keypoints (TRACK_SITES the hand has)
+    human_keypoint_index: np.ndarray  # (K,) the human keypoint each site matches
+    params: dict  # load_hand(name, **params) rebuilds this hand exactly
+
+
+@contextlib.contextmanager
+def _mujoco_quiet():
+    """Silence MuJoCo's warnings about attaching without a name prefix (the source's names are kept on purpose),
+    which it would print and append to MUJOCO_LOG.TXT in the working directory."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda msg: None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _add_root(spec: mujoco.MjSpec, name: str, mass: float, radius: float) -> mujoco.MjsBody:
+    """Root body with the six virtual joints and their force-limited position actuators. Gains: critically damped
+    10 Hz servos for the hand's mass (slides) and for mass * radius^2 (hinges) -- they stand in for an arm."""
+    root = spec.worldbody.add_body(name=name)
+    omega = 2 * np.pi * 10.0
+    for i, jn in enumerate(ROOT_JOINTS):
+        slide = i < 3
+        axis = np.eye(3)[i % 3]
+        root.add_joint(
+            name=jn,
+            type=mujoco.mjtJoint.mjJNT_SLIDE if slide else mujoco.mjtJoint.mjJNT_HINGE,
+            axis=axis,
+            damping=0.0,
+            armature=0.0 if slide else 1e-3,
+        )
+        inertia = mass if slide else mass * radius**2
+        act = spec.add_actuator(name=f"act_{jn}", target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=inertia * omega**2, kv=2 * inertia * omega)
+        fmax = 20 * mass * 9.81 if slide else 20 * mass * 9.81 * radius
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-fmax, fmax]
+    return root
+
+
+def _shadow_spec() -> mujoco.MjSpec:
+    """Shadow hand of gymnasium-robotics (hand/robot.xml), re-rooted: the forearm is dropped, the wrist body
+    (WRJ1, WRJ0 and all fingers) hangs under a floating root oriented like the other hands (at q = 0 the fingers
+    point +x, the thumb side is +y, the palm faces -z). Its 24 joints, 20 actuators (renamed act_<joint>, same gains
+    and force limits), tendons, contact pairs and touch sensors are kept. The four distal joints FFJ0/MFJ0/RFJ0/
+    LFJ0 stay unactuated, coupled to J1 by the model's own tendon constraints T_*J1c, as in the real hand."""
+    # located without importing gymnasium_robotics (its import prints deprecation notices)
+    package = importlib.util.find_spec("gymnasium_robotics").submodule_search_locations[0]
+    hand_dir = pathlib.Path(package).resolve() / "envs" / "assets" / "hand"
+    src = mujoco.MjSpec.from_file(str(hand_dir / "reach.xml"))
+    # the parent's defaults win on attach; align them so attach has nothing to report
+    src.option.iterations = mujoco.MjSpec().option.iterations
+    for f in ("njmax", "nconmax", "nuser_jnt", "nuser_site", "nuser_tendon", "nuser_actuator", "nuser_sensor"):
+        setattr(src, f, -1)
+    mesh_dir = (hand_dir / src.meshdir).resolve()
+    spec = mujoco.MjSpec()
+    spec.modelname = "shadow_hand"
+    root = _add_root(spec, "hand_root", mass=0.9, radius=0.1)
+    root.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.005, 0, 0], contype=0, conaffinity=0, group=3, mass=0.05)
+    # shadow wrist frame (fingers +z, thumb +x, palm -y) -> root frame (fingers +x, thumb +y, palm -z)
+    # and the palm's origin (WRJ0, kp_wrist_0) at the root's origin
+    frame = root.add_frame(quat=[0.5, 0.5, 0.5, 0.5])
+    with _mujoco_quiet():
+        wrist = frame.attach_body(src.body("robot0:wrist"), "", "")
+    wrist.pos = [0.0, 0.0, -src.body("robot0:palm").pos[2]]
+    # the source's user numbers would make every scene that attaches the hand warn about nuser_* conflicts
+    for kind in ("joints", "tendons", "actuators", "sensors", "sites"):
+        for el in getattr(spec, kind):
+            el.userdata = []
+    for f in ("nuser_jnt", "nuser_site", "nuser_tendon", "nuser_actuator", "nuser_sensor"):
+        setattr(spec, f, -1)
+    # MjSpec references are by name, so the source's names (robot0:...) stay; only actuators are renamed
+    for act in spec.actuators:
+        if not act.name.startswith("act_"):
+            act.name = "act_" + act.target
+    for mesh in spec.meshes:
+        mesh.file = str(mesh_dir / mesh.file)
+    for d, f in zip(DIGITS, ("th", "ff", "mf", "rf", "lf"), strict=True):
+        tip = spec.site(f"robot0:S_{f}tip")
+        spec.body(f"robot0:{f}distal").add_site(name=f"kp_tip_{d}", pos=tip.pos, size=[0.004, 0, 0], group=3)
+    # wrist keypoints: WRJ0's centre (palm origin), index and little MCP joint centres (knuckle origins)
+    spec.body("robot0:palm").add_site(name="kp_wrist_0", size=[0.004, 0, 0], group=3)
+    spec.body("robot0:ffknuckle").add_site(name="kp_wrist_1", size=[0.004, 0, 0], group=3)
+    spec.body("robot0:lfknuckle").add_site(name="kp_wrist_2", size=[0.004, 0, 0], group=3)
+    return spec
+
+
+# Default human hand (right, metres), from the MANO-fitted DexMV clip, in the palm frame: origin at the wrist (0),
+# x toward the middle MCP (9), y toward the index side (5 - 17), z = x * y (back of the hand).
+HUMAN_PALM = ((0.023, 0.024, -0.018), (0.087, 0.023, -0.006), (0.094, 0.0, 0.0), (0.084, -0.023, -0.002),
+              (0.071, -0.040, -0.006))  # keypoints 1 (thumb CMC), 5, 9, 13, 17 (MCPs)
+HUMAN_BONES = (0.036, 0.030, 0.030, 0.032, 0.022, 0.025, 0.035, 0.025, 0.025, 0.031, 0.025, 0.025, 0.022, 0.020,
+               0.019)  # the 15 phalanx lengths, thumb 1-2, 2-3, 3-4, index 5-6, 6-7, 7-8, ..., little 19-20
+# joint limits (rad) like a real hand's; flexion is a positive rotation about the phalanx's y (toward the palm),
+# abduction about its z (toward the thumb side is positive)
+HUMAN_LIMITS = {
+    "thumb_cmc_abd": (-0.70, 0.90), "thumb_cmc_flex": (-0.60, 1.20), "thumb_mcp_abd": (-0.35, 0.35),
+    "thumb_mcp_flex": (-0.35, 1.20), "thumb_ip": (-0.35, 1.45),
+    "index_mcp_abd": (-0.35, 0.45), "middle_mcp_abd": (-0.40, 0.40), "ring_mcp_abd": (-0.45, 0.35),
+    "little_mcp_abd": (-0.60, 0.35),
+}
+for _d in DIGITS[1:]:
+    HUMAN_LIMITS.update({f"{_d}_mcp_flex": (-0.50, 1.70), f"{_d}_pip": (-0.10, 1.95), f"{_d}_dip": (-0.35, 1.50)})
+
+
+def _frame_from(x: np.ndarray, toward: np.ndarray) -> np.ndarray:
+    """Rotation whose x axis is `x` and whose z axis is the part of `toward` orthogonal to x."""
+    x = x / np.linalg.norm(x)
+    z = toward - x * (toward @ x)
+    z = z / np.linalg.norm(z)
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def _mat2quat(r: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).reshape(9))
+    return q
+
+
+def _human_spec(palm, bones) -> mujoco.MjSpec:
+    """The license-free MANO-like right hand: a palm (root, keypoints 0, 1, 5, 9, 13, 17 fixed in it as in MANO) and
+    15 phalanx bodies with capsules. Finger MCP: abduction then flexion; PIP, DIP: flexion. Thumb CMC: abduction
+    then flexion (2 DoF), MCP: abduction + flexion, IP: flexion. Each phalanx frame has x along the bone (straight
+    hand at q = 0), z toward the back of the digit. Sizes scale with the palm (middle MCP distance / 94 mm)."""
+    palm = np.asarray(palm, dtype=np.float64).reshape(5, 3)
+    bones = np.asarray(bones, dtype=np.float64).reshape(5, 3)
+    s = np.linalg.norm(palm[2]) / 0.094
+    spec = mujoco.MjSpec()
+    spec.modelname = "human_hand"
+    spec.compiler.autolimits = True
+    root = _add_root(spec, "palm", mass=0.45, radius=0.08)
+    site = {"size": [0.004 * s, 0, 0], "group": 3}
+    root.add_site(name=HUMAN_KEYPOINT_SITES[0], **site)
+    root.add_site(name="kp_wrist_0", **site)
+    capsule = {"type": mujoco.mjtGeom.mjGEOM_CAPSULE, "density": 1000.0, "condim": 3, "friction": [1.0, 0.005, 1e-4]}
+    # palm: the four metacarpals and the carpus as capsules
+    r_palm = 0.011 * s
+    for f in range(1, 5):
+        root.add_geom(name=f"palm_{DIGITS[f]}", fromto=np.r_[0.25 * palm[f] + [0, 0, -0.002 * s], palm[f]],
+                      size=[r_palm, 0, 0], **capsule)
+    root.add_geom(name="palm_carpus", fromto=np.r_[0.3 * palm[4], 0.6 * palm[0] + [0, 0, 0.008 * s]],
+                  size=[0.013 * s, 0, 0], **capsule)
+    radii = np.array([[0.0115, 0.0105, 0.0095], [0.0095, 0.0085, 0.0075], [0.0095, 0.0085, 0.0075],
+                      [0.0090, 0.0080, 0.0072], [0.0080, 0.0072, 0.0066]]) * s
+    for f, digit in enumerate(DIGITS):
+        base = 1 + 4 * f
+        if digit == "thumb":
+            # rest direction along the metacarpal (DexMV's mean), the nail facing the index side and the back, so
+            # flexion curls the thumb across the palm toward the little finger
+            rot = _frame_from(np.array([0.70, 0.50, -0.50]), np.array([0.0, 0.7, 0.7]))
+            names = [("thumb_cmc_abd", "thumb_cmc_flex"), ("thumb_mcp_abd", "thumb_mcp_flex"), ("thumb_ip",)]
+        else:
+            rot = np.eye(3)
+            names = [(f"{digit}_mcp_abd", f"{digit}_mcp_flex"), (f"{digit}_pip",), (f"{digit}_dip",)]
+        root.add_site(name=HUMAN_KEYPOINT_SITES[base], pos=palm[f], **site)
+        parent, pos, quat = root, palm[f], _mat2quat(rot)
+        for k in range(3):
+            length = bones[f, k]
+            body = parent.add_body(name=f"{digit}_{k + 1}", pos=pos, quat=quat)
+            for jn in names[k]:
+                axis = [0, 0, 1] if jn.endswith("_abd") else [0, 1, 0]
+                body.add_joint(name=jn, type=mujoco.mjtJoint.mjJNT_HINGE, axis=axis, range=HUMAN_LIMITS[jn],
+                               damping=0.05, armature=1e-4)
+            r = radii[f, k]
+            end = length - r if k == 2 else length  # the tip keypoint lies on the fingertip's surface
+            body.add_geom(name=f"{digit}_{k + 1}", fromto=[0, 0, 0, end, 0, 0], size=[r, 0, 0], **capsule)
+            body.add_site(name=HUMAN_KEYPOINT_SITES[base + 1 + k], pos=[length, 0, 0], **site)
+            if k == 2:
+                body.add_site(name=f"kp_tip_{digit}", pos=[length, 0, 0], **site)
+            if digit == "index" and k == 0:
+                body.add_site(name="kp_wrist_1", **site)
+            if digit == "little" and k == 0:
+                body.add_site(name="kp_wrist_2", **site)
+            parent, pos, quat = body, [length, 0, 0], [1, 0, 0, 0]
+    for j in spec.joints[len(ROOT_JOINTS):]:
+        act = spec.add_actuator(name=f"act_{j.name}", target=j.name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=2.0, kv=0.05, inheritrange=1.0)
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-1.5, 1.5]
+    return spec
+
+
+def load_hand(name: str, **params) -> Hand:
+    """Build a hand by name (HAND_NAMES). human: params palm (5x3) and bones (15) in metres (see HUMAN_PALM,
+    HUMAN_BONES); shadow and eyesight take no parameters."""
+    if name not in HAND_NAMES:
+        raise InputError(f"--hand: unknown hand {name!r} (choose from {', '.join(HAND_NAMES)})")
+    if name == "human":
+        params = {"palm": np.asarray(params.pop("palm", HUMAN_PALM), float).reshape(5, 3).tolist(),
+                  "bones": np.asarray(params.pop("bones", HUMAN_BONES), float).reshape(15).tolist(), **params}
+    if set(params) - ({"palm", "bones"} if name == "human" else set()):
+        raise InputError(f"load_hand({name!r}): unknown parameters {sorted(params)}")
+    if name == "shadow":
+        with _mujoco_quiet():
+            xml = _shadow_spec().to_xml()
+    elif name == "human":
+        xml = _human_spec(params["palm"], params["bones"]).to_xml()
+    else:
+        path = ASSETS_DIR / "eyesight_hand.xml"
+        if not path.is_file():
+            raise InputError(f"hand eyesight: {path} not found")
+        xml = path.read_text()
+    m = mujoco.MjModel.from_xml_string(xml)
+    joints = [m.joint(i).name for i in range(m.njnt)]
+    one_dof = (m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE) | (m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE)
+    if tuple(joints[:6]) != ROOT_JOINTS or not one_dof.all():
+        raise InputError(f"hand {name}: needs root joints {ROOT_JOINTS} first and only hinge/slide joints")
+    sites = [s for s in TRACK_SITES if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, s) >= 0]
+    rng = np.where(m.jnt_limited[:, None].astype(bool), m.jnt_range, [-np.inf, np.inf])
+    return Hand(
+        name=name,
+        spec_xml=xml,
+        joint_names=joints,
+        joint_range=rng.astype(np.float64),
+        keypoint_sites=sites,
+        human_keypoint_index=np.array([TRACK_HUMAN_INDEX[TRACK_SITES.index(s)] for s in sites], dtype=np.int64),
+        params=params,
+    )
+
+
+def hand_spec(hand: Hand) -> mujoco.MjSpec:
+    """An editable MjSpec of the hand (attach it into a scene with frame.attach_body(spec.body(...)))."""
+    return mujoco.MjSpec.from_string(hand.spec_xml)
+
+
+def hand_model(hand: Hand) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(hand.spec_xml)
+
+
+@functools.lru_cache(maxsize=16)
+def _hand_info(spec_xml: str) -> dict:
+    """What the optimisers need from the compiled model, compiled once per hand."""
+    m = mujoco.MjModel.from_xml_string(spec_xml)
+    return {"actuated": m.jnt_qposadr[m.actuator_trnid[:, 0]].astype(np.int64), "couplings": _couplings(m)}
+
+
+def hand_actuated_joints(hand: Hand) -> np.ndarray:
+    """(nu,) index into qpos of the joint each actuator drives, in actuator order."""
+    return _hand_info(hand.spec_xml)["actuated"].copy()
+
+
+def hand_ctrl(hand: Hand, q):
+    """Joint position targets (..., nu) for a hand configuration q (..., nq) (numpy or torch). For Shadow the
+    four coupled distal joints have no actuator; they follow J1 through the tendon coupling."""
+    return q[..., hand_actuated_joints(hand)]
+
+
+def _couplings(m: mujoco.MjModel) -> list[tuple[int, int, float, float, float, float]]:
+    """Joint couplings of the model: limited fixed tendons a*q_dep + b*q_drv in a narrow [lo, hi] whose q_dep has no
+    actuator (Shadow's T_FFJ1c ...). Returns (dep, drv, a, b, lo, hi) with qpos indices."""
+    driven = set(m.actuator_trnid[:, 0].tolist())
+    out = []
+    for t in range(m.ntendon):
+        adr, num = m.tendon_adr[t], m.tendon_num[t]
+        if num != 2 or not m.tendon_limited[t] or np.ptp(m.tendon_range[t]) > 0.01:
+            continue
+        if np.any(m.wrap_type[adr:adr + 2] != mujoco.mjtWrap.mjWRAP_JOINT):
+            continue
+        (j0, j1), (c0, c1) = m.wrap_objid[adr:adr + 2], m.wrap_prm[adr:adr + 2]
+        if (j0 in driven) == (j1 in driven):
+            continue
+        if j0 in driven:
+            (j0, c0), (j1, c1) = (j1, c1), (j0, c0)
+        lo, hi = m.tendon_range[t]
+        out.append((int(m.jnt_qposadr[j0]), int(m.jnt_qposadr[j1]), float(c0), float(c1), float(lo), float(hi)))
+    return out
+
+
+def project_qpos(hand: Hand, q: torch.Tensor, couple: bool = True) -> torch.Tensor:
+    """q (..., nq) clamped into the joint ranges, with coupled joints set from their drivers (Shadow: J0 from J1,
+    centred in the tendon band, and J1 limited so the band can be met). Differentiable (through the drivers)."""
+    lo = torch.as_tensor(hand.joint_range[:, 0], dtype=q.dtype, device=q.device)
+    hi = torch.as_tensor(hand.joint_range[:, 1], dtype=q.dtype, device=q.device)
+    q = torch.maximum(torch.minimum(q, hi), lo)
+    if not couple:
+        return q
+    cols = list(q.unbind(-1))
+    for dep, drv, a, b, t_lo, t_hi in _hand_info(hand.spec_xml)["couplings"]:
+        mid = 0.5 * (t_lo + t_hi)
+        d = ((mid - b * cols[drv]) / a).clamp(hand.joint_range[dep, 0], hand.joint_range[dep, 1])
+        # where the dependent joint saturates, keep the driver inside the band it allows
+        b_lo, b_hi = (t_lo - a * d) / b, (t_hi - a * d) / b
+        if b < 0:
+            b_lo, b_hi = b_hi, b_lo
+        cols[drv] = torch.maximum(torch.minimum(cols[drv], b_hi), b_lo)
+        cols[dep] = ((mid - b * cols[drv]) / a).clamp(hand.joint_range[dep, 0], hand.joint_range[dep, 1])
+    return torch.stack(cols, -1)
+
+
+def limit_violations(hand: Hand, q: np.ndarray, tol: float = 1e-6) -> dict:
+    """Count joint-range and coupling-tendon violations of a trajectory q (T, nq), measured with MuJoCo itself."""
+    m = hand_model(hand)
+    d = mujoco.MjData(m)
+    q = np.asarray(q, dtype=np.float64).reshape(-1, m.nq)
+    lim = m.jnt_limited.astype(bool)
+    joint = int(((q[:, lim] < m.jnt_range[lim, 0] - tol) | (q[:, lim] > m.jnt_range[lim, 1] + tol)).sum())
+    tendon = 0
+    tl = m.tendon_limited.astype(bool)
+    if tl.any():
+        for qt in q:
+            d.qpos[:] = qt
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_tendon(m, d)
+            L = d.ten_length[tl]
+            tendon += int(((L < m.tendon_range[tl, 0] - tol) | (L > m.tendon_range[tl, 1] + tol)).sum())
+    return {"joint_limit_violations": joint, "tendon_limit_violations": tendon}
+
+
+class TorchFK(torch.nn.Module):
+    """Forward kinematics of a hand in torch, read from the compiled MjModel's body tree exactly as mj_kinematics
+    does it (body offsets, then each body's joints in order: slides translate along their axis, hinges rotate about
+    their anchor; angles relative to qpos0). q (..., nq) -> world pos (..., nbody, 3), rot (..., nbody, 3, 3);
+    body 0 is the world. Differentiable, batched over any leading dims, dtype follows q."""
+
+    def __init__(self, hand: Hand | mujoco.MjModel):
+        super().__init__()
+        m = hand_model(hand) if isinstance(hand, Hand) else hand
+        one_dof = (m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE) | (m.jnt_type == mujoco.mjtJoint.mjJNT_HINGE)
+        if not one_dof.all():
+            raise ValueError("TorchFK handles hinge and slide joints only")
+        self.nq, self.nbody = m.nq, m.nbody
+        self.parent = m.body_parentid.tolist()
+        rot = np.zeros((m.nbody, 9))
+        for b in range(m.nbody):
+            mujoco.mju_quat2Mat(rot[b], m.body_quat[b])
+        self.register_buffer("body_pos", torch.as_tensor(m.body_pos, dtype=torch.float64))
+        self.register_buffer("body_rot", torch.as_tensor(rot.reshape(-1, 3, 3), dtype=torch.float64))
+        axis = torch.as_tensor(m.jnt_axis, dtype=torch.float64)
+        skew = torch.zeros(m.njnt, 3, 3, dtype=torch.float64)
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+        skew = skew - skew.transpose(1, 2)
+        self.register_buffer("jnt_axis", axis)
+        self.register_buffer("jnt_pos", torch.as_tensor(m.jnt_pos, dtype=torch.float64))
+        self.register_buffer("jnt_skew", skew)
+        self.register_buffer("jnt_skew2", skew @ skew)
+        self.register_buffer("qpos0", torch.as_tensor(m.qpos0, dtype=torch.float64))
+        self.joints = [
+            [(j, int(m.jnt_qposadr[j]), m.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE)
+             for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b])]
+            for b in range(m.nbody)
+        ]
+        srot = np.zeros((m.nsite, 9))
+        for s in range(m.nsite):
+            mujoco.mju_quat2Mat(srot[s], m.site_quat[s])
+        self.site_names = [m.site(i).name for i in range(m.nsite)]
+        self.register_buffer("site_body", torch.as_tensor(m.site_bodyid, dtype=torch.long))
+        self.register_buffer("site_pos", torch.as_tensor(m.site_pos, dtype=torch.float64))
+
+    def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dt = q.dtype
+        batch = q.shape[:-1]
+        theta = q - self.qpos0.to(dt)
+        eye = torch.eye(3, dtype=dt, device=q.device)
+        pos = [torch.zeros(*batch, 3, dtype=dt, device=q.device)]
+        rot = [eye.expand(*batch, 3, 3)]
+        for b in range(1, self.nbody):
+            pp, pr = pos[self.parent[b]], rot[self.parent[b]]
+            p = pp + pr @ self.body_pos[b].to(dt)
+            r = pr @ self.body_rot[b].to(dt)
+            for j, adr, slide in self.joints[b]:
+                a = theta[..., adr, None, None]
+                if slide:
+                    p = p + (r @ self.jnt_axis[j].to(dt)) * a[..., 0]
+                    continue
+                jp = self.jnt_pos[j].to(dt)
+                anchor = p + r @ jp
+                r = r @ (eye + torch.sin(a) * self.jnt_skew[j].to(dt) + (1 - torch.cos(a)) * self.jnt_skew2[j].to(dt))
+                p = anchor - r @ jp
+            pos.append(p)
+            rot.append(r)
+        return torch.stack(pos, -2), torch.stack(rot, -3)
+
+    def site_index(self, names) -> list[int]:
+        missing = [n for n in names if n not in self.site_names]
+        if missing:
+            raise KeyError(f"hand has no sites {missing}")
+        return [self.site_names.index(n) for n in names]
+
+    def site_positions(self, q: torch.Tensor, site_names) -> torch.Tensor:
+        """World positions (..., K, 3) of the named sites."""
+        idx = torch.as_tensor(self.site_index(site_names), device=q.device)
+        return self.transform_points(q, self.site_body[idx], self.site_pos[idx].to(q.dtype))
+
+    def transform_points(self, q: torch.Tensor, body_index: torch.Tensor, local_points: torch.Tensor) -> torch.Tensor:
+        """Points given in their bodies' frames (P,) / (P, 3) -> world (..., P, 3), e.g. sample_surface_points'."""
+        pos, rot = self(q)
+        body_index = torch.as_tensor(body_index, device=q.device)
+        local = torch.as_tensor(local_points, dtype=q.dtype, device=q.device)
+        return pos[..., body_index, :] + torch.einsum("...pij,pj->...pi", rot[..., body_index, :, :], local)
+
+
+def _geom_area(m: mujoco.MjModel, g: int) -> float:
+    t, s = mujoco.mjtGeom(int(m.geom_type[g])), m.geom_size[g]
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return 4 * np.pi * s[0] ** 2
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        return 4 * np.pi * s[0] ** 2 + 4 * np.pi * s[0] * s[1]
+    if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        return 2 * np.pi * s[0] ** 2 + 4 * np.pi * s[0] * s[1]
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        return 8 * (s[0] * s[1] + s[1] * s[2] + s[0] * s[2])
+    if t == mujoco.mjtGeom.mjGEOM_MESH:
+        v, f = _mesh_arrays(m, g)
+        return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+    raise ValueError(f"sample_surface_points: geom type {t} of geom {m.geom(g).name!r} not supported")
+
+
+def _mesh_arrays(m: mujoco.MjModel, g: int) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh geom's vertices (in the geom frame) and faces."""
+    k = m.geom_dataid[g]
+    v = m.mesh_vert[m.mesh_vertadr[k]:m.mesh_vertadr[k] + m.mesh_vertnum[k]]
+    f = m.mesh_face[m.mesh_faceadr[k]:m.mesh_faceadr[k] + m.mesh_facenum[k]]
+    return v.astype(np.float64), f.astype(np.int64)
+
+
+def _sample_geom(m: mujoco.MjModel, g: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points uniform (by area) on a geom's surface, in the geom frame."""
+    t, s = mujoco.mjtGeom(int(m.geom_type[g])), m.geom_size[g]
+
+    def sphere_dirs(k):
+        d = rng.normal(size=(k, 3))
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return s[0] * sphere_dirs(n)
+    if t in (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER):
+        r, h = s[0], s[1]
+        side = 4 * np.pi * r * h
+        ends = 4 * np.pi * r**2 if t == mujoco.mjtGeom.mjGEOM_CAPSULE else 2 * np.pi * r**2
+        on_side = rng.random(n) < side / (side + ends)
+        phi = rng.uniform(0, 2 * np.pi, n)
+        p = np.stack([r * np.cos(phi), r * np.sin(phi), rng.uniform(-h, h, n)], axis=1)
+        k = int((~on_side).sum())
+        if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            cap = r * sphere_dirs(k)  # the two hemispheres together make one sphere, split by the sign of z
+            cap[:, 2] += np.sign(cap[:, 2]) * h
+        else:
+            rho, ang = r * np.sqrt(rng.random(k)), rng.uniform(0, 2 * np.pi, k)
+            cap = np.stack([rho * np.cos(ang), rho * np.sin(ang), h * rng.choice([-1.0, 1.0], k)], axis=1)
+        p[~on_side] = cap
+        return p
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        face_area = np.array([s[1] * s[2], s[0] * s[2], s[0] * s[1]]).repeat(2)
+        face = rng.choice(6, size=n, p=face_area / face_area.sum())
+        p = rng.uniform(-1, 1, size=(n, 3)) * s
+        axis = face // 2
+        p[np.arange(n), axis] = s[axis] * np.where(face % 2 == 0, 1.0, -1.0)
+        return p
+    v, f = _mesh_arrays(m, g)
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    pick = rng.choice(len(f), size=n, p=area / area.sum())
+    u, w = rng.random(n), rng.random(n)
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    a, b, c = tri[pick, 0], tri[pick, 1], tri[pick, 2]
+    return a + u[:, None] * (b - a) + w[:, None] * (c - a)
+
+
+def _inside_geom(m: mujoco.MjModel, g: int, p: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Which points p (geom frame) lie strictly inside geom g (meshes: inside their convex hull, as MuJoCo
+    collides them)."""
+    t, s = mujoco.mjtGeom(int(m.geom_type[g])), m.geom_size[g]
+    if t == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return np.linalg.norm(p, axis=1) < s[0] - eps
+    if t == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        z = np.clip(p[:, 2], -s[1], s[1])
+        return np.linalg.norm(p - np.c_[np.zeros((len(p), 2)), z], axis=1) < s[0] - eps
+    if t == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        return (np.linalg.norm(p[:, :2], axis=1) < s[0] - eps) & (np.abs(p[:, 2]) < s[1] - eps)
+    if t == mujoco.mjtGeom.mjGEOM_BOX:
+        return np.all(np.abs(p) < s[:3] - eps, axis=1)
+    v, _ = _mesh_arrays(m, g)
+    hull = scipy.spatial.ConvexHull(v)
+    return np.all(p @ hull.equations[:, :3].T + hull.equations[:, 3] < -eps, axis=1)
+
+
+def _geom_frame(m: mujoco.MjModel, g: int) -> np.ndarray:
+    r = np.zeros(9)
+    mujoco.mju_quat2Mat(r, m.geom_quat[g])
+    return r.reshape(3, 3)
+
+
+def sample_surface_points(hand: Hand, n: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """n points spread uniformly (by area) over the hand's collision geometry (geoms with contype or conaffinity:
+    spheres, capsules, cylinders, boxes, meshes), in their bodies' frames: (body_index (n,) long, local (n, 3)).
+    Points buried inside another collision geom of the same body are dropped, so the set covers the outer surface.
+    Move them with TorchFK.transform_points."""
+    m = hand_model(hand)
+    geoms = np.flatnonzero((m.geom_contype | m.geom_conaffinity) != 0)
+    if n <= 0 or len(geoms) == 0:
+        raise ValueError(f"sample_surface_points: need n > 0 and collision geoms (hand {hand.name}, n={n})")
+    rng = np.random.default_rng(seed)
+    area = np.array([_geom_area(m, g) for g in geoms])
+    bodies, points = [], []
+    total = 0
+    while total < n:
+        counts = rng.multinomial(2 * n, area / area.sum())
+        for g, k in zip(geoms, counts, strict=True):
+            if k == 0:
+                continue
+            p = _sample_geom(m, g, int(k), rng)
+            rg = _geom_frame(m, g)
+            local = p @ rg.T + m.geom_pos[g]  # body frame
+            keep = np.ones(len(p), dtype=bool)
+            for h in geoms[(m.geom_bodyid[geoms] == m.geom_bodyid[g]) & (geoms != g)]:
+                keep &= ~_inside_geom(m, h, (local - m.geom_pos[h]) @ _geom_frame(m, h))
+            bodies.append(np.full(int(keep.sum()), m.geom_bodyid[g]))
+            points.append(local[keep])
+            total += int(keep.sum())
+    bodies, points = np.concatenate(bodies), np.concatenate(points)
+    pick = np.sort(rng.choice(len(bodies), size=n, replace=False))
+    return torch.as_tensor(bodies[pick], dtype=torch.long), torch.as_tensor(points[pick], dtype=torch.float32)
 
 
 # ==== SYNTHETIC DEMOS ====
@@ -53,8 +1236,470 @@ class Args:
 
 # ==== METRICS ====
 
+# DESIGN.md §7, the one implementation every stage reports with. Per-frame errors against the demo, means over frames.
+
+SUCCESS_LEVELS = {"success_s1": (10.0, 2.0), "success_s2": (20.0, 5.0), "success_s3": (30.0, 10.0)}  # (deg, cm)
+
+
+def rotation_error_deg(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Angle of q_ref^-1 q in degrees, (..., 4) w x y z each (q and -q are the same rotation)."""
+    q_ref = np.asarray(q_ref, np.float64)
+    q = np.asarray(q, np.float64)
+    dot = np.abs((q_ref * q).sum(-1)) / (np.linalg.norm(q_ref, axis=-1) * np.linalg.norm(q, axis=-1))
+    return np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
+
+
+def chamfer_mm(a: np.ndarray, b: np.ndarray, max_pairs: int = 2**24) -> np.ndarray:
+    """Symmetric Chamfer distance per frame, mm: the mean of the two one-sided mean nearest-neighbour distances
+    between point sets a (T, P, 3) and b (T, Q, 3), batched over frames (at most `max_pairs` distances at once)."""
+    a = torch.as_tensor(np.asarray(a), dtype=torch.float32)
+    b = torch.as_tensor(np.asarray(b), dtype=torch.float32)
+    chunk = max(1, max_pairs // (a.shape[1] * b.shape[1]))
+    out = []
+    for i in range(0, len(a), chunk):
+        d = torch.cdist(a[i:i + chunk], b[i:i + chunk])
+        out.append(0.5 * (d.min(2).values.mean(1) + d.min(1).values.mean(1)))
+    return torch.cat(out).double().numpy() * 1000.0
+
+
+def compute_metrics(demo: Demo, object_pos=None, object_quat=None, robot_keypoints=None, human_keypoint_index=None,
+                    robot_points=None, penetration=None) -> dict:
+    """Figures of a trajectory against its demo (DESIGN.md §7). Inputs are per frame of the demo (T, ...):
+    object_pos (T, 3) m and object_quat (T, 4) w x y z (the object's trajectory; needs a demo with an object),
+    robot_keypoints (T, K, 3) m matched to the demo's keypoints human_keypoint_index (K,), robot_points (T, P, 3)
+    robot surface points (CD against the demo's hand_points, or its 21 keypoints where it has none), penetration
+    (T,) depth in mm. Returns the means over frames under the §7 names, success_s1..s3 (1.0 when the object stays
+    within the level's rotation and translation bounds in every frame), and per-frame arrays under "per_frame"."""
+    T = demo.num_frames
+    out, per = {}, {}
+
+    def frames(name, x, shape):
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != shape:
+            raise InputError(f"compute_metrics: {name}: expected shape {(T, *shape[1:])}, got {x.shape}")
+        return x
+
+    if object_pos is not None or object_quat is not None:
+        if not demo.has_object:
+            raise InputError(f"compute_metrics: {demo.path or demo.source}: the demo has no object to compare with")
+        pos = frames("object_pos", object_pos, (T, 3))
+        quat = frames("object_quat", object_quat, (T, 4))
+        per["rot_err_deg"] = rotation_error_deg(demo.object_quat, quat)
+        per["trans_err_cm"] = np.linalg.norm(pos - demo.object_pos, axis=-1) * 100.0
+        for name, (deg, cm) in SUCCESS_LEVELS.items():
+            out[name] = float(np.all(per["rot_err_deg"] <= deg) and np.all(per["trans_err_cm"] <= cm))
+    if robot_keypoints is not None:
+        idx = np.asarray(human_keypoint_index, dtype=np.int64)
+        kp = np.asarray(robot_keypoints, dtype=np.float64)
+        if kp.ndim != 3 or kp.shape[0] != T or kp.shape[1:] != (len(idx), 3):
+            raise InputError(f"compute_metrics: robot_keypoints: expected shape {(T, len(idx), 3)}, got {kp.shape}")
+        per["mpjpe_mm"] = np.linalg.norm(kp - demo.hand_keypoints[:, idx], axis=-1).mean(1) * 1000.0
+    if robot_points is not None:
+        pts = np.asarray(robot_points)
+        if pts.ndim != 3 or pts.shape[0] != T or pts.shape[2] != 3:
+            raise InputError(f"compute_metrics: robot_points: expected shape ({T}, P, 3), got {pts.shape}")
+        human = demo.hand_points if demo.hand_points is not None else demo.hand_keypoints
+        per["cd_mm"] = chamfer_mm(pts, human)
+    if penetration is not None:
+        pen = np.asarray(penetration, dtype=np.float64).reshape(-1)
+        if pen.shape != (T,):
+            raise InputError(f"compute_metrics: penetration: expected {T} per-frame depths (mm), got {pen.shape}")
+        out["penetration_max_mm"] = float(pen.max())
+        out["penetration_mean_mm"] = float(pen.mean())
+        per["penetration_mm"] = pen
+    for name in ("rot_err_deg", "trans_err_cm", "mpjpe_mm", "cd_mm"):
+        if name in per:
+            out[name] = float(per[name].mean())
+    out["per_frame"] = per
+    return out
+
 
 # ==== QUASI-PHYSICAL SIMULATOR ====
+# One rigid object (SDF grid from its mesh) on a table, pushed by a kinematic hand point set. The hand follows its
+# joint targets exactly (FK), in every stage: contact moves only the object, so the optimiser, not the simulator,
+# must keep the hand out of the object (penetration loss); residual_train.py learns what this leaves out. In the
+# relaxed stage each point adds a free offset alpha*a_i (seed eq. 5 at quasi-static equilibrium, unit attachment
+# stiffness, contact reaction on the point neglected). Contact: per point, active when sdf < d_c, normal spring-damper
+# and a tangential spring on the displacement since contact began, Coulomb-limited (tanh). Each point carries 1/P of
+# the stiffness: k_n, k_d, k_f are whole-hand values (the stiffness if every point were in contact), so a row means
+# the same for 200 or 2,000 points. The object is integrated linearly implicitly (Baraff-Witkin: contact stiffness and
+# damping enter a 6x6 solve per substep), which is what keeps k_n = 4e6 stable at a few substeps per 30 fps frame.
+
+CURRICULUM_COLUMNS = ("alpha", "d_c", "k_n", "k_d", "k_f", "mu")
+# Seed Tables 4 and 5 (alpha, d_c [m], k_n, k_d, k_f), with whole-hand stiffness (see above) and mu = 1.
+# The seed's mu = 10 is not kept: with a kinematic hand squeezing harder is free, so a large mu only hides slip.
+_T4_DC = (0.1, 0.1, 0.05, 0.03, 0.025, 0.02, 0.015, 0.01, 0.0, 0.0)
+_T4_KN = (4e4, 4e4, 8e4, 1e5, 2e5, 3e5, 3.5e5, 4e5, 4e6, 4e6)
+_T4_KF = (1e5, 1e5, 2e5, 4e5, 5e5, 6e5, 8e5, 1e6, 1e7, 1e7)
+_T5_DC = (0.1, 0.1, 0.05, 0.02, 0.01, 0.0, 0.0)
+_T5_KN = (4e4, 4e4, 8e4, 3e5, 4e5, 4e6, 4e6)
+_T5_KF = (1e5, 1e5, 2e5, 6e5, 1e6, 1e7, 1e7)
+
+
+def _seed_table(d_c, k_n, k_f) -> tuple:
+    return tuple((0.1 if i == 0 else 0.0, *row, 1.0) for i, row in enumerate(zip(d_c, k_n, (1e3,) * len(d_c), k_f,
+                                                                                 strict=True)))
+
+
+CURRICULA = {"table4": _seed_table(_T4_DC, _T4_KN, _T4_KF), "table5": _seed_table(_T5_DC, _T5_KN, _T5_KF)}
+CURRICULA["none"] = CURRICULA["table4"][-1:]
+
+
+def curriculum_rows(name: str, table=None) -> list[dict]:
+    """The curriculum as a list of row dicts (CURRICULUM_COLUMNS); `table` (rows of 6 numbers) overrides the preset."""
+    if table is None:
+        if name not in CURRICULA:
+            raise InputError(f"--curriculum: unknown preset {name!r} (choose from {', '.join(CURRICULA)})")
+        table = CURRICULA[name]
+    rows = []
+    for i, row in enumerate(table):
+        if len(row) != len(CURRICULUM_COLUMNS) or not all(np.isfinite(row)) or min(row) < 0:
+            raise InputError(f"--curriculum-table: row {i} must be {len(CURRICULUM_COLUMNS)} finite numbers >= 0 "
+                             f"({', '.join(CURRICULUM_COLUMNS)}), got {row}")
+        rows.append(dict(zip(CURRICULUM_COLUMNS, map(float, row), strict=True)))
+    if not rows:
+        raise InputError("--curriculum-table: needs at least one row")
+    return rows
+
+
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of (..., 4) w x y z quaternions."""
+    aw, av = a[..., :1], a[..., 1:]
+    bw, bv = b[..., :1], b[..., 1:]
+    return torch.cat([aw * bw - (av * bv).sum(-1, keepdim=True), aw * bv + bw * av + torch.cross(av, bv, dim=-1)], -1)
+
+
+def _quat_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Constant tensors that turn the per-substep rotation algebra into one matmul each (autograd cost is per op):
+    R = Q2R @ vec(q q^T) (homogeneous form, exact for unit q); dq/dt = (Q2W @ q).reshape(4, 3) @ w / 2 for the
+    world angular velocity w; [r]x = (r @ SKEW).reshape(3, 3)."""
+    def homog(q):
+        w, x, y, z = q
+        return np.array([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
+                         2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x),
+                         2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z])
+    eye = np.eye(4)
+    q2r = np.zeros((9, 4, 4))
+    for a in range(4):
+        for b in range(4):
+            q2r[:, a, b] = homog(eye[a]) if a == b else (homog(eye[a] + eye[b]) - homog(eye[a]) - homog(eye[b])) / 2
+    q2w = np.zeros((4, 3, 4))  # [0, w] (x) q as a linear map of w
+    for k, (w, x, y, z) in enumerate(eye):
+        q2w[:, :, k] = [[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]]
+    skew = np.zeros((3, 3, 3))
+    for k in range(3):
+        e = np.eye(3)[k]
+        skew[k] = np.cross(e, np.eye(3))  # row i: e_k x e_i -> skew[k] maps to [e_k]x transposed
+    return q2r.reshape(9, 16), q2w.reshape(12, 4), -skew.reshape(3, 9)
+
+
+def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) unit w x y z quaternions -> (..., 3, 3) rotation matrices."""
+    q2r = torch.as_tensor(_Q2R, dtype=q.dtype)
+    return ((q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16) @ q2r.T).reshape(*q.shape[:-1], 3, 3)
+
+
+_Q2R, _Q2W, _SKEW = _quat_matrices()
+
+
+_SDF_CACHE: dict[str, dict] = {}
+
+
+def _winding_numbers(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Generalized winding number (Jacobson et al. 2013) of a triangle soup at each point: ~1 inside, ~0 outside,
+    robust to holes and non-manifold scans (Van Oosterom-Strackee solid angles, chunked)."""
+    tri_t = torch.from_numpy(tri)
+    out = []
+    for chunk in torch.from_numpy(points).split(max(1, 4_000_000 // len(tri))):
+        a, b, c = (tri_t[None, :, k] - chunk[:, None] for k in range(3))
+        la, lb, lc = a.norm(dim=-1), b.norm(dim=-1), c.norm(dim=-1)
+        det = (a * torch.cross(b, c, dim=-1)).sum(-1)
+        den = la * lb * lc + (a * b).sum(-1) * lc + (b * c).sum(-1) * la + (c * a).sum(-1) * lb
+        out.append(torch.atan2(det, den).sum(1) / (2 * np.pi))
+    return torch.cat(out).numpy()
+
+
+def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0.004, pad: float = 0.03,
+                     seed: int = 0) -> dict:
+    """Signed distance grid of a mesh that need not be watertight (the real scans are not), cached by mesh hash.
+
+    Unsigned distance: nearest of dense surface samples (cKDTree; error ~ spacing/8). Sign: next to the surface
+    (within 1.5 voxels) from the nearest sample's face normal; elsewhere per connected region of the off-surface
+    voxels by a vote of generalized winding numbers, falling back to per-voxel winding numbers where a region's vote
+    is split (a hole joins inside and outside). Returns numpy arrays: values (nx,ny,nz) [m, negative inside],
+    grad (nx,ny,nz,3), origin (3,), spacing, build_s."""
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    v = np.ascontiguousarray(vertices, np.float64)
+    f = np.ascontiguousarray(faces, np.int64)
+    key = hashlib.sha256(v.tobytes() + f.tobytes() + f"{spacing}:{pad}:{seed}".encode()).hexdigest()
+    if key in _SDF_CACHE:
+        return _SDF_CACHE[key]
+    t0 = time.perf_counter()
+    mesh = trimesh.Trimesh(v, f, process=False)
+    lo = v.min(0) - pad
+    shape = np.ceil((v.max(0) + pad - lo) / spacing).astype(int) + 1
+    axes = [lo[i] + spacing * np.arange(shape[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    n_samples = int(np.clip(64 * mesh.area / spacing**2, 20_000, 400_000))
+    pts, fidx = trimesh.sample.sample_surface(mesh, n_samples, seed=seed)
+    normals = mesh.face_normals[fidx]
+    dist, nearest = cKDTree(pts).query(grid)
+    inside = np.zeros(len(grid), bool)
+    band = dist < 1.5 * spacing
+    inside[band] = ((grid[band] - pts[nearest[band]]) * normals[nearest[band]]).sum(-1) < 0
+    labels, n_regions = ndimage.label(~band.reshape(shape))
+    labels = labels.reshape(-1)
+    tri = v[f]
+    rng = np.random.default_rng(seed)
+    for region in range(1, n_regions + 1):
+        idx = np.flatnonzero(labels == region)
+        probe = rng.choice(idx, min(len(idx), 32), replace=False)
+        vote = (_winding_numbers(grid[probe], tri) > 0.5).mean()
+        if 0.1 < vote < 0.9:
+            inside[idx] = _winding_numbers(grid[idx], tri) > 0.5
+        else:
+            inside[idx] = vote >= 0.5
+    values = np.where(inside, -dist, dist).reshape(shape)
+    sdf = dict(values=values.astype(np.float32), grad=np.stack(np.gradient(values, spacing), -1).astype(np.float32),
+               origin=lo, spacing=float(spacing), build_s=time.perf_counter() - t0)
+    _SDF_CACHE[key] = sdf
+    return sdf
+
+
+class _SDFLookup(torch.autograd.Function):
+    """Trilinear lookup of (distance, gradient) in an SDF grid with the analytic Jacobian cached in forward: one
+    autograd node instead of ~30 (the rollout's backward cost is per node)."""
+
+    @staticmethod
+    def forward(ctx, p, table, origin, spacing, hi, strides, corners, bits):
+        u = (p - origin) / spacing
+        uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), hi)
+        i0 = uc.floor()
+        f = uc - i0
+        corner = table[(i0.long() * strides).sum(-1, keepdim=True) + corners]  # (N, 8, 4)
+        ff = torch.where(bits, f[:, None, :], 1 - f[:, None, :])  # (N, 8, 3) per-axis weight of each corner
+        sgn = bits.to(p.dtype) * 2 - 1
+        w = ff.prod(-1)  # (N, 8)
+        dw = torch.stack([sgn[:, 0] * ff[:, :, 1] * ff[:, :, 2], sgn[:, 1] * ff[:, :, 0] * ff[:, :, 2],
+                          sgn[:, 2] * ff[:, :, 0] * ff[:, :, 1]], -1) * ((u == uc).to(p.dtype) / spacing)[:, None]
+        val = (w[:, None] @ corner).squeeze(1)
+        out = u - uc
+        out_len = out.norm(dim=-1)
+        d = val[:, 0] + out_len * spacing
+        gnorm = val[:, 1:].norm(dim=-1, keepdim=True) + 1e-9
+        n = val[:, 1:] / gnorm
+        ctx.save_for_backward(corner, dw, out / (out_len[:, None] + 1e-12), n, gnorm)
+        return d, n
+
+    @staticmethod
+    def backward(ctx, grad_d, grad_n):
+        corner, dw, out_dir, n, gnorm = ctx.saved_tensors
+        grad_g = (grad_n - n * (n * grad_n).sum(-1, keepdim=True)) / gnorm
+        grad_val = torch.cat([grad_d[:, None], grad_g], -1)  # (N, 4)
+        grad_p = ((corner @ grad_val[:, :, None]).transpose(1, 2) @ dw).squeeze(1) + grad_d[:, None] * out_dir
+        return grad_p, None, None, None, None, None, None, None
+
+
+class QuasiSim(torch.nn.Module):
+    """Differentiable quasi-physical simulator: a kinematic hand point set, one rigid object, a table (DESIGN §5).
+
+    Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
+    mass), lin_damping [N s/m], ang_damping [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
+    internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 2,
+                 table_z: float | None = None, table_row: dict | None = None, density: float = 400.0,
+                 gravity: float = 9.81, sdf_spacing: float = 0.004, object_points: int = 128,
+                 contact_smoothing: float = 5e-4, seed: int = 0, dtype: torch.dtype = torch.float64):
+        super().__init__()
+        mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
+        hull = mesh.convex_hull
+        mass = density * hull.volume
+        inertia = np.diag(hull.moment_inertia) * density
+        self.fps, self.substeps, self.gravity = float(fps), int(substeps), float(gravity)
+        self.dt = 1.0 / (self.fps * self.substeps)
+        self.table_z = table_z
+        self.table_row = table_row or dict(zip(CURRICULUM_COLUMNS, CURRICULA["table4"][-1], strict=True))
+        self.beta = 1.0 / contact_smoothing
+        self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
+        vals = np.concatenate([self.sdf["values"][..., None], self.sdf["grad"]], -1)
+        shape = np.array(vals.shape[:3])
+        strides = np.array([shape[1] * shape[2], shape[2], 1])
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ strides
+        self.register_buffer("sdf_table", torch.tensor(vals.reshape(-1, 4), dtype=dtype))
+        self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=dtype))
+        self.register_buffer("sdf_hi", torch.tensor(shape - 1 - 1e-6, dtype=dtype))
+        self.register_buffer("sdf_strides", torch.tensor(strides))
+        self.register_buffer("sdf_corners", torch.tensor(corners))
+        self.register_buffer("sdf_bits", torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) > 0)
+        self.register_buffer("q2r", torch.tensor(_Q2R.T, dtype=dtype))
+        self.register_buffer("q2w", torch.tensor(_Q2W, dtype=dtype))
+        self.register_buffer("skew", torch.tensor(_SKEW, dtype=dtype))
+        self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=dtype))
+        hv = hull.vertices
+        if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
+            keep = [int(np.argmin(hv[:, 2]))]
+            d = np.linalg.norm(hv - hv[keep[0]], axis=1)
+            while len(keep) < object_points:
+                keep.append(int(np.argmax(d)))
+                d = np.minimum(d, np.linalg.norm(hv - hv[keep[-1]], axis=1))
+            hv = hv[keep]
+        self.register_buffer("object_points", torch.tensor(hv - hull.center_mass, dtype=dtype))
+        self.register_buffer("eye3", torch.eye(3, dtype=dtype))
+        self.register_buffer("down", torch.tensor([0.0, 0.0, -1.0], dtype=dtype))
+        self.register_buffer("up_t", torch.zeros(len(hv), 3, dtype=dtype).index_fill_(1, torch.tensor([2]), 1.0))
+        self.register_buffer("far_t", torch.ones(len(hv), dtype=dtype))
+        self.log_mass = torch.nn.Parameter(torch.tensor(np.log(mass), dtype=dtype))
+        self.log_inertia = torch.nn.Parameter(torch.tensor(np.log(inertia), dtype=dtype))
+        self.log_lin_damping = torch.nn.Parameter(torch.tensor(np.log(1e-3), dtype=dtype))
+        self.log_ang_damping = torch.nn.Parameter(torch.tensor(np.log(1e-5), dtype=dtype))
+
+    # ---- S ----
+    def S(self) -> dict:
+        return dict(mass=self.log_mass.exp(), inertia_diag=self.log_inertia.exp(),
+                    lin_damping=self.log_lin_damping.exp(), ang_damping=self.log_ang_damping.exp())
+
+    def set_S(self, S: dict) -> None:
+        with torch.no_grad():
+            for name, p in (("mass", self.log_mass), ("inertia_diag", self.log_inertia),
+                            ("lin_damping", self.log_lin_damping), ("ang_damping", self.log_ang_damping)):
+                p.copy_(torch.as_tensor(S[name], dtype=p.dtype).log())
+
+    def S_parameters(self) -> list[torch.nn.Parameter]:
+        return [self.log_mass, self.log_inertia, self.log_lin_damping, self.log_ang_damping]
+
+    # ---- geometry ----
+    def sdf_lookup(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N,3) points in the mesh frame -> signed distance (N,) and outward unit normal (N,3): trilinear in the
+        grid (distance, gradient), differentiable in p; beyond the grid the distance to the grid box is added."""
+        return _SDFLookup.apply(p.to(self.sdf_table.dtype), self.sdf_table, self.sdf_origin, self.sdf["spacing"],
+                                self.sdf_hi, self.sdf_strides, self.sdf_corners, self.sdf_bits)
+
+    def object_frame(self, points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        """World points (..., P, 3) -> the mesh frame of the object at mesh-frame poses pos (..., 3), quat (..., 4)."""
+        return (points - pos[..., None, :]) @ quat_to_mat(quat)
+
+    def penetration(self, points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        """Depth [m] of world points (T, P, 3) inside the object at poses (T,3), (T,4): relu(-sdf), (T, P)."""
+        local = self.object_frame(points, pos, quat)
+        d, _ = self.sdf_lookup(local.reshape(-1, 3))
+        return torch.relu(-d).reshape(points.shape[:-1])
+
+    # ---- dynamics ----
+    def init_state(self, pos: torch.Tensor, quat: torch.Tensor, vel=None, angvel=None, num_points: int = 0) -> dict:
+        """State from a mesh-frame pose and the mesh origin's linear / world angular velocity (default at rest)."""
+        dt = self.sdf_table.dtype
+        pos, quat = torch.as_tensor(pos, dtype=dt), torch.as_tensor(quat, dtype=dt)
+        quat = quat / quat.norm()
+        w = torch.zeros(3, dtype=dt) if angvel is None else torch.as_tensor(angvel, dtype=dt)
+        r = quat_to_mat(quat) @ self.com_local
+        v = torch.zeros(3, dtype=dt) if vel is None else torch.as_tensor(vel, dtype=dt) + torch.cross(w, r, dim=-1)
+        n = num_points + len(self.object_points)
+        return dict(x=pos + r, q=quat, vw=torch.cat([v, w]), s=torch.zeros(n, 3, dtype=dt),
+                    sig=torch.ones(n, dtype=dt))
+
+    def pose(self, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mesh-frame pose (pos, quat) of a state."""
+        return state["x"] - quat_to_mat(state["q"]) @ self.com_local, state["q"]
+
+    def _point_params(self, row: dict, num_points: int, share: int) -> tuple[torch.Tensor, ...]:
+        """Per-point (hand points, then table points) d_c, k_n, k_d, k_f, mu; hand stiffness shared out 1/share."""
+        dt = self.sdf_table.dtype
+        n_o = len(self.object_points)
+        tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
+        out = []
+        for name in ("d_c", "k_n", "k_d", "k_f", "mu"):
+            hand = row[name] / share if name.startswith("k") else row[name]
+            table = (tab[name] / n_o if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
+            out.append(torch.cat([torch.full((num_points,), hand, dtype=dt), torch.full((n_o,), table, dtype=dt)]))
+        return tuple(out)
+
+    def step(self, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor, params: tuple, S: dict,
+             wrench: torch.Tensor | None = None) -> dict:
+        """One substep. hand (P,3): hand points at the end of the substep, hand_vel (P,3) their velocity; params from
+        _point_params (for these P); S = self.S(). Linearly implicit in the object's velocity (v, w): the contact
+        forces at the end of the step, linearised, enter M' = M + dt (D + sum_i J_i^T (dt K_i + C_i) J_i)."""
+        dc, kn, kd, kf, mu = params
+        dt, x, q, vw = self.dt, state["x"], state["q"], state["vw"]
+        R = ((q[:, None] * q[None]).reshape(16) @ self.q2r).reshape(3, 3)
+        r_h = hand - x
+        d_h, n_h = self.sdf_lookup(r_h @ R + self.com_local)
+        r_t = self.object_points @ R.T
+        r = torch.cat([r_h, r_t])
+        u = torch.cat([n_h @ -R.T, self.up_t])  # direction of the push on the object
+        d_t = r_t[:, 2] + (x[2] - self.table_z) if self.table_z is not None else self.far_t
+        pen = dc - torch.cat([d_h, d_t])
+        sp = torch.nn.functional.softplus(pen, beta=self.beta)
+        act = torch.sigmoid(self.beta * pen)
+        vo = torch.cat([hand_vel, torch.zeros_like(r_t)])
+        vn_o = (vo * u).sum(-1, keepdim=True)
+        s = state["s"]
+        s_t = s - (s * u).sum(-1, keepdim=True) * u
+        kfe = (state["sig"] * kf * act)[:, None]
+        f0 = u * (kn * sp + kd * act * vn_o.squeeze(1))[:, None] - kfe * (s_t - dt * (vo - vn_o * u))
+        a = (dt * kn + kd) * act
+        b = dt * kfe.squeeze(1)
+        jac = torch.cat([self.eye3.expand(len(r), 3, 3), (r @ self.skew).reshape(-1, 3, 3)], -1)  # v_pt = jac @ vw
+        uj = (u[:, None] @ jac).squeeze(1)
+        m, iw = S["mass"], (R * S["inertia_diag"]) @ R.T
+        mass6 = torch.block_diag(m * self.eye3, iw)
+        lhs = mass6 + dt * (torch.einsum("n,nki,nkj->ij", b, jac, jac) + (uj.T * (a - b)) @ uj + S["damping6"])
+        wo = vw[3:]
+        ext = torch.cat([self.gravity * m * self.down, -torch.cross(wo, iw @ wo, dim=-1)])
+        rhs = mass6 @ vw + dt * ((f0[:, None] @ jac).sum(0).squeeze(0) + ext)
+        if wrench is not None:
+            rhs = rhs + dt * wrench
+        vw1 = torch.linalg.solve(lhs, rhs)
+        vpt = jac @ vw1
+        vrel = vpt - vo
+        vrel_n = (vrel * u).sum(-1, keepdim=True)
+        s1 = act[:, None] * (s_t + dt * (vrel - vrel_n * u))
+        fn = torch.relu(kn * (sp - dt * act * (vpt * u).sum(-1)) - kd * act * vrel_n.squeeze(1))
+        ft = kf[:, None] * s1.norm(dim=-1, keepdim=True)
+        lim = (mu * fn)[:, None] + 1e-12
+        ratio = lim * torch.tanh(ft / lim) / (ft + 1e-12)
+        q1 = q + (0.5 * dt) * ((self.q2w @ q).reshape(4, 3) @ vw1[3:])
+        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1).detach(),
+                    d=d_h)
+
+    def rollout(self, hand_points: torch.Tensor, row: dict, pos0, quat0, vel0=None, angvel0=None,
+                wrench: torch.Tensor | None = None, cull: bool = True, share: int | None = None) -> dict:
+        """Simulate the object through a hand point trajectory (T, P, 3) [world] under one curriculum row.
+
+        Frame 0 is the given state; frames t -> t+1 take `substeps` substeps with hand points linearly interpolated.
+        wrench (T-1, 6): an extra world force / torque about the centre of mass per frame (residual physics).
+        cull: a no-grad pass first finds the points that ever come within d_c + 20 smoothing widths of the object;
+        only those enter the differentiable pass (the others' forces are < k e^-20: the result is the same).
+        share: the point count the stiffness is shared over (default P; the culled pass keeps the full P).
+        Returns pos (T,3), quat (T,4) of the mesh frame, min_sdf (P,) over the rollout, and the final state."""
+        T, P = hand_points.shape[:2]
+        hand_points = hand_points.to(self.sdf_table.dtype)
+        if cull and torch.is_grad_enabled():
+            with torch.no_grad():
+                min_sdf = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, cull=False)["min_sdf"]
+            keep = torch.nonzero(min_sdf < row["d_c"] + 20 / self.beta).squeeze(1)
+            out = self.rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, False, P)
+            out["min_sdf"] = min_sdf
+            return out
+        params = self._point_params(row, P, share or max(P, 1))
+        S = self.S()
+        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
+        state = self.init_state(pos0, quat0, vel0, angvel0, P)
+        poses = [self.pose(state)]
+        min_sdf = torch.full((P,), float("inf"), dtype=hand_points.dtype)
+        for t in range(T - 1):
+            h0, h1 = hand_points[t], hand_points[t + 1]
+            hv = (h1 - h0) * self.fps
+            for k in range(self.substeps):
+                hk = h1 if k == self.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / self.substeps)
+                state = self.step(state, hk, hv, params, S, None if wrench is None else wrench[t])
+                min_sdf = torch.minimum(min_sdf, state["d"].detach())
+            poses.append(self.pose(state))
+        pos, quat = zip(*poses, strict=True)
+        return dict(pos=torch.stack(pos), quat=torch.stack(quat), min_sdf=min_sdf, state=state)
 
 
 # ==== TRANSFER STAGES ====
@@ -67,7 +1712,23 @@ class Args:
 
 
 def main(args: Args) -> dict:
-    raise NotImplementedError("transfer stages not built yet")
+    try:
+        if args.list_demos:
+            return list_demos()
+        demo = load_demo(args.demo, args.frames, mano_dir=args.mano_dir)
+        if args.export_demo:
+            save_demo(demo, args.export_demo)
+            return _final_line({"exported": args.export_demo, "frames": demo.num_frames, "source": demo.source})
+        if args.render_demo:
+            render_demo(demo, args.render_demo)
+            return _final_line({"rendered": args.render_demo, "frames": demo.num_frames, "source": demo.source})
+        transfer = globals().get("run_transfer")  # H-sim's transfer path (stages 1-2), once it exists
+        if transfer is None:
+            raise NotImplementedError("transfer stages not built yet")
+        return transfer(args, demo)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,592 @@
+"""Stage 5: track the transferred manipulation in the target simulator (MuJoCo or PyBullet) with open-loop replay or
+closed-loop model-predictive control, measure it against the human demonstration, and export a replayable result
+(QuasiSim seed A.3 "tracking via closed-loop MPC", B.2, C.2 baselines; DESIGN.md §6-§7).
+
+    python mpc_track.py --transfer runs/lift_box/transfer.pt --planner sampling --run-name lift_box_mpc
+    python mpc_track.py --transfer runs/lift_box/transfer.pt --residual runs/lift_box_res/residual.pt \
+        --planner gradient --run-name lift_box_grad
+    python mpc_track.py --check-replay runs/lift_box_mpc/result
+
+Writes runs/<run>/result/: scene.xml (+ meshes), rollout.npz (ctrl per physics step; replays with plain mj_step),
+demo.npz (the tracked window), metrics.json, errors.png, video.mp4; and runs/<run>/mpc_track.json (= the last line).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Literal
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+import torch
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+from quasisim_transfer import Demo, InputError, compute_metrics, load_hand, render_demo, save_demo
+from residual_train import SimDiverged, build_target_sim
+
+
+@dataclass
+class Args:
+    transfer: str = ""
+    """runs/<run>/transfer.pt written by quasisim_transfer.py (required unless --check-replay)"""
+    residual: str | None = None
+    """residual.pt written by residual_train.py: its refined controls are replayed / are the MPC's nominal plan"""
+    sim: Literal["mujoco", "pybullet"] = "mujoco"
+    """target simulator the manipulation is evaluated in"""
+    planner: Literal["open-loop", "sampling"] = "sampling"
+    """open-loop: replay the controls; sampling: predictive sampling (MPPI) over look-ahead copies of the target
+    MuJoCo, rolled out with mujoco.rollout across cores"""
+    run_name: str | None = None
+    """output folder under runs/ (default: CleanRL-style mpc_track__<planner>__<seed>__<unix time>)"""
+    seed: int = 0
+    """random seed (numpy and torch)"""
+    compare_open_loop: bool = True
+    """also replay the controls open-loop in a fresh copy of the target simulator, for errors.png and the
+    MPC-vs-open-loop figures in the JSON"""
+    check_replay: str | None = None
+    """only check a result folder: replay its rollout.npz in plain MuJoCo from its scene.xml and print the error"""
+    replay_tol: float = 1e-6
+    """largest allowed |qpos| difference of the replay check"""
+
+    # ---- MPC cost (errors are divided by the success-level-1 sizes, so the terms are dimensionless) ----
+    horizon: int = 8
+    """look-ahead q in frames"""
+    w_object: float = 1.0
+    """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
+    w_keypoint: float = 0.1
+    """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame"""
+    w_smooth: float = 0.01
+    """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
+    w_nominal: float = 0.01
+    """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
+
+    # ---- sampling planner ----
+    samples: int = 32
+    """control sequences sampled per MPPI iteration (the current plan is always one of them)"""
+    iterations: int = 2
+    """MPPI iterations per frame"""
+    temperature: float = 0.1
+    """MPPI temperature as a fraction of the spread of the samples' costs (0 = keep the best sample)"""
+    noise_root_pos: float = 0.002
+    """sampling noise std of the hand's root position targets (m)"""
+    noise_root_rot: float = 0.02
+    """sampling noise std of the hand's root rotation targets (rad)"""
+    noise_finger: float = 0.02
+    """sampling noise std of the finger joint targets, as a fraction of each actuator's control range"""
+    threads: int = 0
+    """threads for mujoco.rollout (0: all cores)"""
+
+    # ---- pictures ----
+    video: bool = True
+    """render result/video.mp4 (robot and object in the target simulator beside the demo's hand and object)"""
+    video_width: int = 320
+    """width of the robot view in pixels"""
+    video_height: int = 240
+    """height of the robot view in pixels"""
+
+
+# ==== LOADING ====
+
+
+def load_checkpoint(path: str, kind: str) -> dict:
+    """A checkpoint of the given kind, or InputError naming the file and what is wrong."""
+    if not path or not os.path.isfile(path):
+        raise InputError(f"{kind} checkpoint not found: {path!r}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises many types for corrupt files
+        raise InputError(f"{path}: not a readable {kind} checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != kind:
+        found = ckpt.get("kind") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise InputError(f"{path}: kind is {found!r}, not {kind!r}")
+    return ckpt
+
+
+def as_numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def transfer_demo(ckpt: dict, path: str) -> Demo:
+    """The demo window the transfer tracked, rebuilt from the demo-v1 arrays stored in transfer.pt."""
+    arrays = ckpt.get("demo")
+    if not isinstance(arrays, dict):
+        raise InputError(f"{path}: field 'demo' missing (the demo-v1 arrays of the window)")
+    kw = {}
+    for f in fields(Demo):
+        if f.name in arrays:
+            v = arrays[f.name]
+            kw[f.name] = v if isinstance(v, str) else as_numpy(v)
+    kw["fps"] = float(ckpt.get("fps", kw.get("fps", 30.0)))
+    kw.setdefault("source", str(arrays.get("source", "transfer.pt")))
+    kw["path"] = str(ckpt.get("demo_path", path))
+    for f in fields(Demo):
+        kw.setdefault(f.name, None)
+    demo = Demo(**kw)
+    if not demo.has_object:
+        raise InputError(f"{path}: the demo has no object; mpc_track tracks an object's motion")
+    return demo
+
+
+def nominal_controls(transfer: dict, residual: dict | None, paths: tuple[str, str | None]) -> np.ndarray:
+    """Controls (T, nu) to replay: the residual stage's refined ones when given, else the transfer's."""
+    src, path = (residual, paths[1]) if residual is not None else (transfer, paths[0])
+    if "ctrl" not in src:
+        raise InputError(f"{path}: field 'ctrl' missing")
+    ctrl = as_numpy(src["ctrl"]).astype(np.float64)
+    if ctrl.ndim != 2 or not np.isfinite(ctrl).all():
+        raise InputError(f"{path}: 'ctrl' must be a finite (T, nu) array, got shape {ctrl.shape}")
+    return ctrl
+
+
+# ==== TRACKING ERRORS ====
+
+
+def quat_angle_deg(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Angle of q_ref^-1 q in degrees, batched over leading dims (w x y z, sign-invariant)."""
+    dot = np.abs(np.sum(q_ref * q, axis=-1)) / (np.linalg.norm(q_ref, axis=-1) * np.linalg.norm(q, axis=-1))
+    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
+
+
+@dataclass
+class Reference:
+    """Per-frame tracking targets from the demo, in the target simulator's terms."""
+
+    object_pos: np.ndarray  # (T, 3)
+    object_quat: np.ndarray  # (T, 4)
+    keypoints: np.ndarray  # (T, K, 3) human keypoints matched to the robot's keypoint sites
+
+    @classmethod
+    def from_demo(cls, demo: Demo, hand) -> Reference:
+        kp = np.asarray(demo.hand_keypoints, np.float64)[:, np.asarray(hand.human_keypoint_index)]
+        return cls(np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64), kp)
+
+
+def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoints, args: Args) -> np.ndarray:
+    """Dimensionless object + keypoint tracking cost summed over look-ahead frames; leading dims are samples."""
+    trans_cm = 100.0 * np.linalg.norm(obj_pos - ref.object_pos[frames], axis=-1)
+    rot_deg = quat_angle_deg(ref.object_quat[frames], obj_quat)
+    kp_cm = 100.0 * np.linalg.norm(keypoints - ref.keypoints[frames], axis=-1).mean(-1)
+    per_frame = args.w_object * ((trans_cm / 2.0) ** 2 + (rot_deg / 10.0) ** 2) + args.w_keypoint * (kp_cm / 3.0) ** 2
+    return per_frame.sum(-1)
+
+
+# ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
+
+
+class SamplingPlanner:
+    """MPPI over look-ahead copies of the target MuJoCo. Each frame it reads the evaluated simulation's full physics
+    state (without writing it), rolls out `samples` perturbed control sequences of `horizon` frames with
+    mujoco.rollout on its own MjData copies, and returns the first frame of the cost-weighted plan."""
+
+    def __init__(self, sim, nominal: np.ndarray, ref: Reference, hand, args: Args):
+        self.model, self.spf, self.args, self.ref = sim.model, sim.steps_per_frame, args, ref
+        self.nominal = nominal
+        nthread = args.threads or os.cpu_count() or 1
+        self.datas = [mujoco.MjData(self.model) for _ in range(nthread)]
+        self.scratch = mujoco.MjData(self.model)
+        self.roller = mujoco.rollout.Rollout(nthread=nthread if nthread > 1 else 0)
+        self.rng = np.random.default_rng(args.seed)
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.qpos_at = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_TIME)
+        self.obj_adr = int(sim.object_qpos_adr)
+        self.site_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, s) for s in hand.keypoint_sites]
+        self.noise = actuator_noise_scale(self.model, args)
+        self.lo, self.hi = actuator_limits(self.model)
+        self.plan = np.stack([nominal[min(i, len(nominal) - 1)] for i in range(1, 1 + args.horizon)])
+
+    def __call__(self, n: int, data: mujoco.MjData) -> np.ndarray:
+        """Controls for the step from frame n to n+1, planned from the evaluated simulation's current state."""
+        a, H, T = self.args, self.args.horizon, len(self.nominal)
+        frames = np.minimum(np.arange(n + 1, n + 1 + H), T - 1)
+        state = np.empty(mujoco.mj_stateSize(self.model, self.spec))
+        mujoco.mj_getState(self.model, data, state, self.spec)
+        warm = data.qacc_warmstart.copy()
+        nominal = self.nominal[frames]
+        prev = data.ctrl.copy()  # the targets held now: smoothness is measured from them
+        for _ in range(a.iterations):
+            eps = self.rng.standard_normal((a.samples - 1, H, self.model.nu)) * self.noise
+            U = np.clip(np.concatenate([self.plan[None], self.plan[None] + eps]), self.lo, self.hi)
+            states, _ = self.roller.rollout(
+                self.model, self.datas, state[None], np.repeat(U, self.spf, axis=1), initial_warmstart=warm[None]
+            )
+            qpos = states[:, self.spf - 1 :: self.spf, self.qpos_at : self.qpos_at + self.model.nq]
+            cost = self.cost(qpos, U, frames, prev, nominal)
+            if not np.isfinite(cost).any():
+                raise SimDiverged(f"every look-ahead rollout diverged at frame {n}")
+            cost = np.where(np.isfinite(cost), cost, np.inf)
+            if a.temperature <= 0:
+                self.plan = U[int(np.argmin(cost))]
+            else:
+                lam = a.temperature * max(np.ptp(cost[np.isfinite(cost)]), 1e-12)
+                w = np.exp(-(cost - cost.min()) / lam)
+                self.plan = np.einsum("k,khu->hu", w / w.sum(), U)
+        u = self.plan[0].copy()
+        self.plan = np.concatenate([self.plan[1:], self.nominal[min(n + 1 + H, T - 1)][None]])
+        return u
+
+    def cost(self, qpos: np.ndarray, U: np.ndarray, frames, prev, nominal) -> np.ndarray:
+        K, H, _ = qpos.shape
+        obj_pos = qpos[..., self.obj_adr : self.obj_adr + 3]
+        obj_quat = qpos[..., self.obj_adr + 3 : self.obj_adr + 7]
+        kp = np.empty((K, H, len(self.site_ids), 3))
+        for k in range(K):
+            for h in range(H):
+                self.scratch.qpos[:] = qpos[k, h]
+                mujoco.mj_kinematics(self.model, self.scratch)
+                kp[k, h] = self.scratch.site_xpos[self.site_ids]
+        c = tracking_cost(self.ref, frames, obj_pos, obj_quat, kp, self.args)
+        dU = np.diff(np.concatenate([np.broadcast_to(prev, (K, 1, U.shape[2])), U], axis=1), axis=1) / self.noise
+        c = c + self.args.w_smooth * (dU**2).sum((1, 2))
+        c = c + self.args.w_nominal * (((U - nominal) / self.noise) ** 2).sum((1, 2))
+        return np.where(np.isfinite(qpos).all((1, 2)), c, np.nan)
+
+
+def actuator_noise_scale(model: mujoco.MjModel, args: Args) -> np.ndarray:
+    """Per-actuator sampling std: root slides and hinges by the CONTRACT's joint names, fingers by control range."""
+    width = np.where(model.actuator_ctrllimited.astype(bool), np.ptp(model.actuator_ctrlrange, axis=1), 1.0)
+    scale = args.noise_finger * width
+    for i in range(model.nu):
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, int(model.actuator_trnid[i, 0])) or ""
+        if name in ("root_x", "root_y", "root_z"):
+            scale[i] = args.noise_root_pos
+        elif name in ("root_rx", "root_ry", "root_rz"):
+            scale[i] = args.noise_root_rot
+    return scale
+
+
+def actuator_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+    limited = model.actuator_ctrllimited.astype(bool)
+    lo = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
+    hi = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+    return lo, hi
+
+
+# ==== EVALUATED ROLLOUT ====
+
+
+@dataclass
+class Trajectory:
+    """What one planner did in the target simulator, per frame (T) and, for MuJoCo, per physics step (S)."""
+
+    planner: str
+    object_pos: np.ndarray  # (T, 3)
+    object_quat: np.ndarray  # (T, 4)
+    keypoints: np.ndarray  # (T, K, 3)
+    surface_points: np.ndarray  # (T, P, 3)
+    penetration_mm: np.ndarray  # (T,)
+    hand_qpos: np.ndarray  # (T, nq_hand)
+    frame_ctrl: np.ndarray  # (T-1, nu)
+    wall_s: float
+    step_ctrl: np.ndarray | None = None  # (S, nu), MuJoCo only
+    step_qpos: np.ndarray | None = None  # (S+1, nq), MuJoCo only
+    qvel0: np.ndarray | None = None
+
+
+def run_rollout(sim, planner_name: str, nominal: np.ndarray, ref: Reference, hand, args: Args) -> Trajectory:
+    """Drive the target simulator through the clip, frame by frame, from its reset state. In MuJoCo every physics
+    step is taken here with plain mj_step (PD targets held for steps_per_frame steps, as TargetSim.step_frame does),
+    so the exported ctrl/qpos are exactly what ran."""
+    T = len(nominal)
+    t0 = time.time()
+    sim.reset()
+    mujoco_sim = sim.sim == "mujoco"
+    planner = SamplingPlanner(sim, nominal, ref, hand, args) if planner_name == "sampling" else None
+    rec = {k: [] for k in ("pos", "quat", "kp", "pts", "pen", "q", "u")}
+    step_ctrl, step_qpos = [], []
+    if mujoco_sim:
+        model, data = sim.model, sim.data
+        data.qacc_warmstart[:] = 0.0  # the replay starts from (qpos0, qvel0) with a zero warm start too
+        step_qpos.append(data.qpos.copy())
+        qvel0 = data.qvel.copy()
+
+    def record():
+        pos, quat = sim.object_pose()
+        rec["pos"].append(np.asarray(pos, np.float64))
+        rec["quat"].append(np.asarray(quat, np.float64))
+        rec["kp"].append(np.asarray(sim.keypoints(), np.float64))
+        rec["pts"].append(np.asarray(sim.surface_points(), np.float64))
+        rec["pen"].append(float(sim.penetration_mm()))
+        rec["q"].append(np.asarray(sim.hand_qpos(), np.float64))
+
+    record()
+    for n in tqdm(range(T - 1), desc=f"{planner_name} ({sim.sim})", leave=False, disable=None):
+        u = planner(n, sim.data) if planner is not None else nominal[n + 1]
+        if mujoco_sim:
+            for _ in range(sim.steps_per_frame):
+                data.ctrl[:] = u
+                mujoco.mj_step(model, data)
+                step_ctrl.append(data.ctrl.copy())
+                step_qpos.append(data.qpos.copy())
+            if not np.isfinite(data.qpos).all():
+                raise SimDiverged(f"{planner_name}: {sim.sim} diverged (non-finite qpos) at frame {n + 1}")
+            # positions, sites and contacts of the state just reached (mj_step leaves them one step behind);
+            # mj_forward writes no state, so the replay is unaffected
+            mujoco.mj_forward(model, data)
+        else:
+            sim.step_frame(u)
+        record()
+        rec["u"].append(np.asarray(u, np.float64))
+    traj = Trajectory(
+        planner=planner_name,
+        object_pos=np.stack(rec["pos"]),
+        object_quat=np.stack(rec["quat"]),
+        keypoints=np.stack(rec["kp"]),
+        surface_points=np.stack(rec["pts"]),
+        penetration_mm=np.asarray(rec["pen"]),
+        hand_qpos=np.stack(rec["q"]),
+        frame_ctrl=np.stack(rec["u"]),
+        wall_s=time.time() - t0,
+    )
+    if mujoco_sim:
+        traj.step_ctrl, traj.step_qpos, traj.qvel0 = np.stack(step_ctrl), np.stack(step_qpos), qvel0
+    return traj
+
+
+def trajectory_metrics(demo: Demo, hand, traj: Trajectory) -> dict:
+    return compute_metrics(
+        demo,
+        traj.object_pos,
+        traj.object_quat,
+        robot_keypoints=traj.keypoints,
+        human_keypoint_index=np.asarray(hand.human_keypoint_index),
+        robot_points=traj.surface_points,
+        penetration=traj.penetration_mm,
+    )
+
+
+# ==== RESULT EXPORT AND REPLAY CHECK ====
+
+
+def save_npz_atomic(path: str, **arrays) -> None:
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def use_exported_model(sim, scene_xml: str) -> None:
+    """Make a MuJoCo TargetSim simulate with the model compiled from its exported scene.xml. MjSpec.to_xml rounds
+    numbers (the timestep to 6 digits, for one), so only that model replays the exported rollout exactly."""
+    sim.model = mujoco.MjModel.from_xml_path(scene_xml)
+    sim.data = mujoco.MjData(sim.model)
+    sim.timestep = float(sim.model.opt.timestep)
+    sim.reset()
+
+
+def write_rollout(result_dir: str, sim, traj: Trajectory, demo_path: str) -> str:
+    """rollout.npz exactly as DESIGN.md §6."""
+    path = os.path.join(result_dir, "rollout.npz")
+    save_npz_atomic(
+        path,
+        ctrl=traj.step_ctrl,
+        qpos0=traj.step_qpos[0],
+        qvel0=traj.qvel0,
+        qpos=traj.step_qpos,
+        timestep=np.float64(sim.model.opt.timestep),
+        steps_per_frame=np.int64(sim.steps_per_frame),
+        object_qpos_adr=np.int64(sim.object_qpos_adr),
+        demo=np.str_(demo_path),
+    )
+    return path
+
+
+def replay_error(result_dir: str) -> float:
+    """Max |qpos| difference between rollout.npz and a replay of its ctrl with plain mj_step in scene.xml."""
+    scene, roll = os.path.join(result_dir, "scene.xml"), os.path.join(result_dir, "rollout.npz")
+    for p in (scene, roll):
+        if not os.path.isfile(p):
+            raise InputError(f"replay check: {p} not found")
+    r = np.load(roll)
+    model = mujoco.MjModel.from_xml_path(scene)
+    if abs(model.opt.timestep - float(r["timestep"])) > 0:
+        raise InputError(f"{scene}: timestep {model.opt.timestep} differs from rollout.npz's {float(r['timestep'])}")
+    data = mujoco.MjData(model)
+    data.qpos[:], data.qvel[:] = r["qpos0"], r["qvel0"]
+    qpos, ctrl = r["qpos"], r["ctrl"]
+    err = float(np.abs(qpos[0] - data.qpos).max())
+    for s in range(len(ctrl)):
+        data.ctrl[:] = ctrl[s]
+        mujoco.mj_step(model, data)
+        err = max(err, float(np.abs(qpos[s + 1] - data.qpos).max()))
+    return err
+
+
+# ==== PICTURES ====
+
+
+def plot_errors(path: str, per_planner: dict[str, dict], fps: float) -> None:
+    """errors.png: object rotation/translation error and MPJPE over time, one line per planner that ran."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [("rot_err_deg", "object rotation error (deg)"), ("trans_err_cm", "object translation error (cm)"),
+            ("mpjpe_mm", "keypoint MPJPE (mm)")]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.2))
+    for ax, (k, label) in zip(axes, keys, strict=True):
+        for name, m in per_planner.items():
+            y = np.asarray(m["per_frame"].get(k, []), dtype=float)
+            if y.size:
+                ax.plot(np.arange(y.size) / fps, y, label=f"{name} (mean {np.nanmean(y):.2f})")
+        ax.set_xlabel("time (s)")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def render_robot_frames(model: mujoco.MjModel, qpos_frames: np.ndarray, look_at: np.ndarray, args: Args) -> np.ndarray:
+    """Offscreen MuJoCo images (T, H, W, 3) of the scene posed at each frame's qpos (no physics is stepped)."""
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, args.video_width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, args.video_height)
+    data = mujoco.MjData(model)
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = look_at
+    cam.distance, cam.azimuth, cam.elevation = 0.7, 140.0, -25.0
+    images = []
+    with mujoco.Renderer(model, args.video_height, args.video_width) as renderer:
+        for q in qpos_frames:
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam)
+            images.append(renderer.render().copy())
+    return np.stack(images)
+
+
+def mujoco_qpos_frames(scene, traj: Trajectory) -> np.ndarray:
+    """(T, nq) qpos of the MuJoCo scene posing each frame's hand joints and object pose (from either simulator)."""
+    q = np.tile(scene.model.qpos0, (len(traj.hand_qpos), 1))
+    q[:, scene.hand_qpos_adr] = traj.hand_qpos
+    a = scene.object_qpos_adr
+    q[:, a : a + 3], q[:, a + 3 : a + 7] = traj.object_pos, traj.object_quat
+    return q
+
+
+# ==== MAIN ====
+
+
+def make_run_dir(args: Args) -> tuple[str, str]:
+    name = args.run_name or f"mpc_track__{args.planner}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join("runs", name)
+    os.makedirs(os.path.join(run_dir, "result"), exist_ok=True)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(asdict(args), f, indent=2, sort_keys=True)
+    return name, run_dir
+
+
+def summary(m: dict) -> dict:
+    return {k: v for k, v in m.items() if k != "per_frame"}
+
+
+def main(args: Args) -> dict:
+    if args.check_replay is not None:
+        err = replay_error(args.check_replay)
+        out = {"replay_max_abs_err": err, "replay_ok": bool(err <= args.replay_tol), "result": args.check_replay}
+        print(json.dumps(out))
+        if err > args.replay_tol:
+            sys.exit(1)
+        return out
+    t_start = time.time()
+    torch.manual_seed(args.seed)
+    transfer = load_checkpoint(args.transfer, "transfer")
+    residual = load_checkpoint(args.residual, "residual") if args.residual else None
+    if residual is not None and residual.get("sim") not in (None, args.sim):
+        raise InputError(f"{args.residual}: fitted to sim {residual.get('sim')!r}, not --sim {args.sim}")
+    if args.planner == "sampling" and args.sim != "mujoco":
+        raise InputError("--planner sampling rolls out copies of the target MuJoCo: use it with --sim mujoco")
+    for k in ("hand", "robot_qpos"):
+        if k not in transfer:
+            raise InputError(f"{args.transfer}: field {k!r} missing")
+    demo = transfer_demo(transfer, args.transfer)
+    hand = load_hand(transfer["hand"], **dict(transfer.get("hand_params") or {}))
+    nominal = nominal_controls(transfer, residual, (args.transfer, args.residual))
+    if len(nominal) != demo.num_frames:
+        raise InputError(f"controls have {len(nominal)} frames but the demo window has {demo.num_frames}")
+    q0 = as_numpy(transfer["robot_qpos"])[0].astype(np.float64)
+    ref = Reference.from_demo(demo, hand)
+
+    name, run_dir = make_run_dir(args)
+    result_dir = os.path.join(run_dir, "result")
+    demo_path = os.path.join(result_dir, "demo.npz")
+    save_demo(demo, demo_path)
+    writer = SummaryWriter(run_dir)
+
+    planners = [args.planner] + (["open-loop"] if args.compare_open_loop and args.planner != "open-loop" else [])
+    trajs, metrics = {}, {}
+    for p in planners:
+        sim = build_target_sim(hand, demo, sim=args.sim, q0=q0)
+        if args.sim == "mujoco":
+            use_exported_model(sim, sim.export_scene(result_dir))
+        trajs[p] = run_rollout(sim, p, nominal, ref, hand, args)
+        metrics[p] = trajectory_metrics(demo, hand, trajs[p])
+        if p == args.planner:
+            main_sim = sim
+    traj = trajs[args.planner]
+
+    out = summary(metrics[args.planner])
+    stage_wall = {"transfer": transfer.get("wall_s"), "residual": (residual or {}).get("wall_s")}
+    stage_wall = {k: float(v) for k, v in stage_wall.items() if isinstance(v, int | float)}
+    stage_wall.update({p: trajs[p].wall_s for p in planners})
+    out.update(planner=args.planner, sim=args.sim, hand=hand.name, frames=demo.num_frames, run=name,
+               demo=str(transfer.get("demo_path", "")), residual=args.residual, stage_wall_s=stage_wall)
+    # the MuJoCo description of the scene (the PyBullet twin is built from the same one), for replay and video
+    if args.sim == "mujoco":
+        scene = main_sim
+    else:
+        scene = build_target_sim(hand, demo, sim="mujoco", q0=q0)
+        use_exported_model(scene, scene.export_scene(result_dir))
+    save_npz_atomic(os.path.join(result_dir, "frames.npz"), hand_qpos=traj.hand_qpos, object_pos=traj.object_pos,
+                    object_quat=traj.object_quat, keypoints=traj.keypoints, ctrl=traj.frame_ctrl,
+                    penetration_mm=traj.penetration_mm, sim=np.str_(args.sim), planner=np.str_(args.planner))
+    if args.sim == "mujoco":
+        write_rollout(result_dir, main_sim, traj, demo_path)
+        out["replay_max_abs_err"] = replay_error(result_dir)
+        if out["replay_max_abs_err"] > args.replay_tol:
+            print(f"warning: rollout.npz replays to {out['replay_max_abs_err']:.3g} > {args.replay_tol:g}",
+                  file=sys.stderr)
+    if "open-loop" in metrics and args.planner != "open-loop":
+        ol = summary(metrics["open-loop"])
+        out["open_loop"] = ol
+        out["improvement_vs_open_loop"] = {k: ol[k] - out[k] for k in ("rot_err_deg", "trans_err_cm", "mpjpe_mm")}
+    for p, m in metrics.items():
+        for k in ("rot_err_deg", "trans_err_cm", "mpjpe_mm"):
+            for t, v in enumerate(m["per_frame"].get(k, [])):
+                writer.add_scalar(f"{p}/{k}", float(v), t)
+    plot_errors(os.path.join(result_dir, "errors.png"), metrics, demo.fps)
+    if args.video:
+        frames = render_robot_frames(scene.model, mujoco_qpos_frames(scene, traj), ref.object_pos[0], args)
+        render_demo(demo, os.path.join(result_dir, "video.mp4"), robot_frames=frames)
+    out["wall_s"] = time.time() - t_start
+    for k, v in out.items():
+        if isinstance(v, int | float):
+            writer.add_scalar(f"final/{k}", v, 0)
+    writer.close()
+    with open(os.path.join(result_dir, "metrics.json"), "w") as f:
+        json.dump({"summary": out, "per_planner": metrics}, f, indent=1, default=float)
+    line = json.dumps(out, default=float)
+    with open(os.path.join(run_dir, "mpc_track.json"), "w") as f:
+        f.write(line + "\n")
+    print(line)
+    return out
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Args))
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except SimDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)

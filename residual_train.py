@@ -1,0 +1,1170 @@
+"""Stage 3 of the transfer: target simulators (MuJoCo, PyBullet), replay buffer, residual physics networks and the
+control transformation (QuasiSim seed A.2 "parameterized residual physics", A.3 "optimizing towards a realistic
+physical environment", C.3 "world model-style training" and "controlling the hand in Bullet"; DESIGN.md §5-§6).
+
+    python residual_train.py --transfer runs/NAME/transfer.pt --sim mujoco --run-name NAME2
+    python residual_train.py --transfer runs/NAME/transfer.pt --sim pybullet --run-name NAME2_bullet
+
+Writes runs/<run>/residual.pt, the input of mpc_track.py.
+
+Honest physics: in both target simulators the object is a free rigid body moved only by contact and gravity; the hand
+moves only through position actuators (finite force limits) on its joints, the six virtual root joints included.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+import weakref
+from dataclasses import asdict, dataclass, field, fields, replace
+
+import mujoco
+import numpy as np
+import pybullet as pb
+import torch
+import trimesh
+import tyro
+from scipy.spatial.transform import Rotation
+
+import quasisim_transfer as qt
+
+SIMS = ("mujoco", "pybullet")
+
+
+@dataclass
+class Args:
+    transfer: str = "runs/transfer/transfer.pt"
+    """transfer.pt written by quasisim_transfer.py (its controls, quasi-sim parameters S and demo window)"""
+    sim: str = "mujoco"
+    """target simulator: mujoco | pybullet"""
+    run_name: str | None = None
+    """output folder name under runs/ (default: CleanRL-style residual_train__<exp>__<seed>__<time>)"""
+    exp_name: str = "residual"
+    """experiment name used in the default run name"""
+    seed: int = 0
+    """random seed (numpy and torch)"""
+
+    # ---- target simulator ----
+    max_timestep: float = 0.002
+    """largest physics step (s); the step is 1/(fps * steps_per_frame) with the fewest substeps that respect it"""
+    object_collision: str = "hull"
+    """object collision geometry from its mesh: hull (one convex hull) | coacd (convex decomposition)"""
+    coacd_threshold: float = 0.08
+    """CoACD concavity threshold (smaller = more parts)"""
+    object_friction: float = 1.0
+    """sliding friction of the object and the table (the hand keeps its own)"""
+    object_mass: float | None = None
+    """object mass (kg); default: the identified mass S.mass of transfer.pt"""
+
+    # ---- the loop (seed A.3 / C.3) ----
+    iterations: int = 3
+    """outer iterations: sample the target simulator -> fit residual physics + control transformation -> optimise
+    controls"""
+    rollouts_per_iter: int = 6
+    """target-simulator rollouts added to the buffer per iteration (the current controls, then noisy copies)"""
+    explore_std: float = 0.5
+    """exploration noise on the PD targets, in units of 1 cm (slides) / 0.05 rad (hinges), smoothed over 3 frames"""
+    buffer_size: int = 1024
+    """replay buffer length in frame transitions (seed 1,024)"""
+    window: int = 19
+    """world-model training rollout length in frames (seed 19)"""
+    fit_steps: int = 60
+    """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
+    lr: float = 1e-4
+    """RAdam learning rate of the residual networks (seed 1e-4)"""
+    lr_S: float = 1e-2
+    """learning rate of the quasi simulator's parameters S (log-space), identified with the residual; 0 keeps S"""
+    ct_steps: int = 200
+    """control-transformation steps per iteration (minibatches of buffer transitions)"""
+    ct_batch: int = 256
+    """control-transformation minibatch size"""
+    ct_lr: float = 1e-3
+    """control-transformation RAdam learning rate"""
+    ctrl_steps: int = 10
+    """control-optimisation Adam steps per iteration in the corrected quasi simulator (seed 256)"""
+    ctrl_lr: float = 2e-3
+    """control-optimisation learning rate (joint-target units: m, rad)"""
+    w_hand: float = 0.1
+    """weight of staying near the transferred hand keypoints (per cm^2) against object tracking (per cm^2, 5 deg)"""
+    w_penetration: float = 0.01
+    """weight of hand-object penetration (per mm^2) in control optimisation"""
+    threads: int = 2
+    """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
+    eval_rollouts: int = 3
+    """held-out target rollouts (fresh noise) for the world-model accuracy figures"""
+    eval_length: int = 10
+    """held-out transition length in frames (seed: 10-step transitions)"""
+    seed_sizes: bool = False
+    """use the seed's residual network sizes (SEED_RESIDUAL) instead of --residual.*"""
+    residual: ResidualConfig = field(default_factory=lambda: ResidualConfig())
+    """residual physics networks (seed A.2)"""
+    control: ControlConfig = field(default_factory=lambda: ControlConfig())
+    """control transformation (seed C.3)"""
+
+
+# ==== TARGET SIMULATORS ====
+
+
+@dataclass
+class Physics:
+    """Target-scene settings shared by both simulators (keyword arguments of build_target_sim)."""
+
+    max_timestep: float = 0.002
+    object_collision: str = "hull"
+    coacd_threshold: float = 0.08
+    object_friction: float = 1.0
+    object_mass: float = 0.2
+    table_size: float = 1.0
+    table_thickness: float = 0.05
+    bullet_solver_iterations: int = 50
+
+
+def physics_from_kwargs(**kw) -> Physics:
+    names = {f.name for f in fields(Physics)}
+    bad = sorted(set(kw) - names)
+    if bad:
+        raise qt.InputError(f"unknown physics option(s) {bad}; known: {sorted(names)}")
+    phys = Physics(**{k: v for k, v in kw.items() if v is not None})
+    if phys.object_collision not in ("hull", "coacd"):
+        raise qt.InputError(f"object_collision must be hull or coacd, got {phys.object_collision!r}")
+    if not (phys.max_timestep > 0 and phys.object_mass > 0):
+        raise qt.InputError("max_timestep and object_mass must be positive")
+    return phys
+
+
+def object_collision_parts(vertices: np.ndarray, faces: np.ndarray, method: str, threshold: float = 0.08):
+    """Convex pieces (list of (V,3) float64, (F,3) int32) that stand in for the object mesh in collision."""
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
+    if method == "hull":
+        hulls = [mesh.convex_hull]
+    else:
+        import coacd  # optional: only this option needs it
+
+        coacd.set_log_level("error")
+        parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold, seed=0)
+        hulls = [trimesh.Trimesh(v, f).convex_hull for v, f in parts]
+        hulls = [h for h in hulls if h.volume > 1e-9]
+    return [(np.asarray(h.vertices, np.float64), np.asarray(h.faces, np.int32)) for h in hulls]
+
+
+def _hand_spec(hand) -> mujoco.MjSpec:
+    return qt.hand_spec(hand) if hasattr(qt, "hand_spec") else mujoco.MjSpec.from_string(hand.spec_xml)
+
+
+def build_scene_spec(hand, demo, phys: Physics) -> tuple[mujoco.MjSpec, dict]:
+    """MuJoCo description of the whole scene: the hand as loaded, the object (free body, convex collision pieces
+    from its mesh, mass phys.object_mass) at its frame-0 pose, a table whose top touches the object's lowest point
+    at frame 0, gravity. Both simulators are built from this one description."""
+    spec = _hand_spec(hand)
+    spec.modelname = "target_scene"
+    spec.option.gravity = [0.0, 0.0, -9.81]
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    fps = float(demo.fps)
+    steps = int(np.ceil(1.0 / (fps * phys.max_timestep) - 1e-9))
+    spec.option.timestep = 1.0 / (fps * steps)
+    info = {"steps_per_frame": steps, "has_object": bool(demo.has_object), "n_parts": 0}
+    if demo.has_object:
+        parts = object_collision_parts(demo.object_vertices, demo.object_faces, phys.object_collision,
+                                       phys.coacd_threshold)
+        volume = sum(trimesh.Trimesh(v, f).volume for v, f in parts)
+        density = phys.object_mass / volume
+        p0 = np.asarray(demo.object_pos[0], np.float64)
+        q0 = np.asarray(demo.object_quat[0], np.float64)
+        body = spec.worldbody.add_body(name="object", pos=p0, quat=q0)
+        body.add_freejoint(name="object_free")
+        for i, (v, f) in enumerate(parts):
+            spec.add_mesh(name=f"object_part{i}", uservert=v.ravel().tolist(), userface=f.ravel().tolist())
+            body.add_geom(name=f"object_part{i}", type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"object_part{i}",
+                          density=density, friction=[phys.object_friction, 0.005, 0.0001], condim=3,
+                          rgba=[0.9, 0.6, 0.2, 1.0])
+        world_v = demo.object_vertices @ Rotation.from_quat(q0, scalar_first=True).as_matrix().T + p0
+        zmin = float(world_v[:, 2].min())
+        half = phys.table_size / 2
+        spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                size=[half, half, phys.table_thickness / 2],
+                                pos=[p0[0], p0[1], zmin - phys.table_thickness / 2],
+                                friction=[phys.object_friction, 0.005, 0.0001], rgba=[0.5, 0.45, 0.4, 1.0])
+        info.update(n_parts=len(parts), table_top=zmin, object_volume=float(volume))
+    spec.worldbody.add_light(name="top", pos=[0, 0, 2.0], dir=[0, 0, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    return spec, info
+
+
+class SimDiverged(RuntimeError):
+    """The target simulation produced non-finite values."""
+
+
+class TargetSim:
+    """A realistic simulator of the transfer scene. ctrl (nu,) are the hand's joint position targets (the PD
+    targets of its position actuators), held for steps_per_frame physics steps per demo frame."""
+
+    sim = ""
+
+    def __init__(self, hand, demo, spec: mujoco.MjSpec, info: dict, q0, phys: Physics):
+        self.hand, self.phys, self.spec = hand, phys, spec
+        self.model = spec.compile()
+        m = self.model
+        self.fps = float(demo.fps)
+        self.steps_per_frame = info["steps_per_frame"]
+        self.timestep = float(m.opt.timestep)
+        self.has_object = info["has_object"]
+        self.nu = m.nu
+        self.joint_ids = np.array([m.joint(n).id for n in hand.joint_names])
+        self.nq_hand = len(self.joint_ids)
+        self.hand_qpos_adr = m.jnt_qposadr[self.joint_ids]
+        self.site_ids = np.array([m.site(n).id for n in hand.keypoint_sites])
+        self.object_body = m.body("object").id if self.has_object else -1
+        self.object_qpos_adr = int(m.jnt_qposadr[m.joint("object_free").id]) if self.has_object else -1
+        self.object_geoms = np.flatnonzero(m.geom_bodyid == self.object_body) if self.has_object else np.zeros(0, int)
+        hand_bodies = np.unique(m.jnt_bodyid[self.joint_ids])
+        root = hand_bodies[0]
+        while m.body_parentid[root] != 0:
+            root = m.body_parentid[root]
+        self.hand_root_body = int(root)
+        self.hand_body_mask = np.zeros(m.nbody, bool)
+        for b in range(m.nbody):
+            c = b
+            while c > 0 and c != root:
+                c = m.body_parentid[c]
+            self.hand_body_mask[b] = c == root
+        self.q0 = np.zeros(self.nq_hand) if q0 is None else np.asarray(q0, np.float64).copy()
+        if self.q0.shape != (self.nq_hand,):
+            raise qt.InputError(f"q0 has shape {self.q0.shape}, the hand has {self.nq_hand} joints")
+        self._points = None
+
+    # shared helpers -----------------------------------------------------------------------------------------------
+    def _check(self, *arrays):
+        for a in arrays:
+            if not np.all(np.isfinite(a)):
+                raise SimDiverged(f"{self.sim} simulation diverged (non-finite state)")
+
+    def surface_points(self) -> np.ndarray:
+        """Robot hand surface points in world (the H-hands sample, moved with the bodies), for Chamfer distance."""
+        if self._points is None:
+            body, local = qt.sample_surface_points(self.hand, 1000)
+            self._points = (np.asarray(body, int), np.asarray(local, np.float64))
+        body, local = self._points
+        pos, rot = self.body_poses()
+        return np.einsum("pij,pj->pi", rot[body], local) + pos[body]
+
+    def export_scene(self, out_dir: str) -> str:
+        return export_scene(self.spec, out_dir)
+
+
+class MujocoSim(TargetSim):
+    sim = "mujoco"
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        self.data = mujoco.MjData(self.model)
+        self.reset()
+
+    def reset(self):
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[self.hand_qpos_adr] = self.q0
+        mujoco.mj_forward(m, d)
+        d.ctrl[:] = d.actuator_length  # start at rest: targets = current actuator lengths
+        self.qpos0, self.qvel0 = d.qpos.copy(), d.qvel.copy()
+
+    def step_frame(self, ctrl) -> None:
+        d = self.data
+        d.ctrl[:] = ctrl
+        for _ in range(self.steps_per_frame):
+            mujoco.mj_step(self.model, d)
+        self._check(d.qpos, d.qvel)
+
+    def object_pose(self):
+        if not self.has_object:
+            return None
+        a = self.object_qpos_adr
+        return self.data.qpos[a:a + 3].copy(), self.data.qpos[a + 3:a + 7].copy()
+
+    def object_velocity(self):
+        """World linear velocity of the mesh-frame origin and world angular velocity of the object."""
+        a, va = self.object_qpos_adr, self.model.jnt_dofadr[self.model.body_jntadr[self.object_body]]
+        R = Rotation.from_quat(self.data.qpos[a + 3:a + 7], scalar_first=True).as_matrix()
+        return self.data.qvel[va:va + 3].copy(), R @ self.data.qvel[va + 3:va + 6]
+
+    def hand_qpos(self) -> np.ndarray:
+        return self.data.qpos[self.hand_qpos_adr].copy()
+
+    def keypoints(self) -> np.ndarray:
+        return self.data.site_xpos[self.site_ids].copy()
+
+    def body_poses(self):
+        return self.data.xpos.copy(), self.data.xmat.reshape(-1, 3, 3).copy()
+
+    def penetration_mm(self) -> float:
+        """Deepest hand-object interpenetration among the current contacts (mm; 0 when none)."""
+        d, m = self.data, self.model
+        worst = 0.0
+        for c in d.contact[:d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if (b1 == self.object_body and self.hand_body_mask[b2]) or (b2 == self.object_body and
+                                                                        self.hand_body_mask[b1]):
+                worst = max(worst, -1000.0 * c.dist)
+        return worst
+
+    def get_state(self):
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        s = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, s, spec)
+        return s
+
+    def set_state(self, state) -> None:
+        mujoco.mj_setState(self.model, self.data, np.asarray(state, np.float64), mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.model, self.data)
+
+
+# ---- URDF export of a compiled MjModel subtree (the PyBullet side of the same description) ----
+
+
+def _tf(pos, quat_wxyz) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_quat(np.asarray(quat_wxyz, np.float64), scalar_first=True).as_matrix()
+    t[:3, 3] = pos
+    return t
+
+
+def _origin(t: np.ndarray) -> str:
+    with warnings.catch_warnings():  # gimbal lock only makes the angles non-unique, the rotation stays exact
+        warnings.simplefilter("ignore")
+        rpy = Rotation.from_matrix(t[:3, :3]).as_euler("xyz")  # URDF rpy = fixed-axis x, y, z
+    return '<origin xyz="{:.9g} {:.9g} {:.9g}" rpy="{:.9g} {:.9g} {:.9g}"/>'.format(*t[:3, 3], *rpy)
+
+
+def _geom_urdf(m: mujoco.MjModel, g: int, shift: np.ndarray, mesh_dir: str, tag: str) -> list[str]:
+    """URDF <collision> elements for one MuJoCo geom (a capsule becomes a cylinder plus two spheres)."""
+    t = np.linalg.inv(shift) @ _tf(m.geom_pos[g], m.geom_quat[g])
+    s = m.geom_size[g]
+    typ = m.geom_type[g]
+    G = mujoco.mjtGeom
+    out = []
+
+    def el(tt, shape):
+        out.append(f"<collision>{_origin(tt)}<geometry>{shape}</geometry></collision>")
+
+    if typ == G.mjGEOM_SPHERE:
+        el(t, f'<sphere radius="{s[0]:.9g}"/>')
+    elif typ == G.mjGEOM_ELLIPSOID:
+        el(t, f'<sphere radius="{s.max():.9g}"/>')
+    elif typ == G.mjGEOM_BOX:
+        el(t, '<box size="{:.9g} {:.9g} {:.9g}"/>'.format(*(2 * s)))
+    elif typ in (G.mjGEOM_CAPSULE, G.mjGEOM_CYLINDER):
+        el(t, f'<cylinder radius="{s[0]:.9g}" length="{2 * s[1]:.9g}"/>')
+        if typ == G.mjGEOM_CAPSULE:
+            for z in (-s[1], s[1]):
+                el(t @ _tf([0, 0, z], [1, 0, 0, 0]), f'<sphere radius="{s[0]:.9g}"/>')
+    elif typ == G.mjGEOM_MESH:
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+        f = m.mesh_face[m.mesh_faceadr[mid]:m.mesh_faceadr[mid] + m.mesh_facenum[mid]]
+        path = os.path.join(mesh_dir, f"{tag}_g{g}.obj")
+        trimesh.Trimesh(v, f, process=False).export(path)
+        el(t, f'<mesh filename="{path}"/>')
+    # planes, heightfields and SDFs have no URDF counterpart in a movable link; the hands use none of them
+    return out
+
+
+def mjcf_to_urdf(m: mujoco.MjModel, root: int, mesh_dir: str, name: str) -> tuple[str, dict]:
+    """URDF text of the body subtree at `root` of a compiled MjModel. Bodies with several joints become chains of
+    near-massless links (MuJoCo applies a body's joints in sequence in the moving frame, as a URDF chain does).
+    The root body's joints are kept (a fixed-base URDF, e.g. the hand's six virtual root joints); a root with a free
+    joint becomes a floating base. Returns (urdf, info) with each body's link name and link-from-body offset."""
+    links, joints = [], []
+    body_link, body_shift = {}, {}
+    J = mujoco.mjtJoint
+
+    def inertial(b, shift, dummy=False):
+        if dummy:
+            return '<inertial><mass value="1e-5"/><inertia ixx="1e-9" iyy="1e-9" izz="1e-9" ixy="0" ixz="0" iyz="0"/>' \
+                   '</inertial>'
+        t = np.linalg.inv(shift) @ _tf(m.body_ipos[b], m.body_iquat[b])
+        inertia = m.body_inertia[b].copy()
+        # MuJoCo's joint armature has no PyBullet counterpart; adding it to all three principal moments keeps
+        # the tensor physical and gives each hinge about the same effective inertia
+        for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+            if m.jnt_type[j] == J.mjJNT_HINGE:
+                inertia += m.dof_armature[m.jnt_dofadr[j]]
+        mass = max(m.body_mass[b], 1e-5)
+        inertia = np.maximum(inertia, 1e-9)
+        return (f'<inertial>{_origin(t)}<mass value="{mass:.9g}"/><inertia ixx="{inertia[0]:.9g}" '
+                f'iyy="{inertia[1]:.9g}" izz="{inertia[2]:.9g}" ixy="0" ixz="0" iyz="0"/></inertial>')
+
+    def add_link(lname, body=None, shift=None, dummy=False):
+        shift = np.eye(4) if shift is None else shift
+        parts = [f'<link name="{lname}">']
+        if body is not None:
+            parts.append(inertial(body, shift, dummy))
+            if not dummy:
+                for g in range(m.body_geomadr[body], m.body_geomadr[body] + m.body_geomnum[body]):
+                    if m.geom_contype[g] or m.geom_conaffinity[g]:
+                        parts += _geom_urdf(m, g, shift, mesh_dir, name)
+        parts.append("</link>")
+        links.append("".join(parts))
+
+    def visit(b, parent_link, parent_shift):
+        bname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}"
+        t_parent = np.linalg.inv(parent_shift) @ _tf(m.body_pos[b], m.body_quat[b])
+        jids = [j for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b])
+                if m.jnt_type[j] != J.mjJNT_FREE]
+        prev_link, t_prev = parent_link, t_parent
+        shift = np.eye(4)
+        if not jids:
+            joints.append(f'<joint name="{bname}_fixed" type="fixed"><parent link="{prev_link}"/>'
+                          f'<child link="{bname}"/>{_origin(t_prev)}</joint>')
+        for k, j in enumerate(jids):
+            if m.qpos0[m.jnt_qposadr[j]] != 0:
+                raise qt.InputError(f"joint {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)} has a nonzero ref")
+            jname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j)
+            shift = _tf(m.jnt_pos[j], [1, 0, 0, 0])
+            last = k == len(jids) - 1
+            child = bname if last else f"{bname}__{jname}"
+            typ = "prismatic" if m.jnt_type[j] == J.mjJNT_SLIDE else "revolute"
+            lim = m.jnt_range[j] if m.jnt_limited[j] else np.array([-1e3, 1e3])
+            joints.append(f'<joint name="{jname}" type="{typ}"><parent link="{prev_link}"/><child link="{child}"/>'
+                          f'{_origin(t_prev @ shift)}<axis xyz="{m.jnt_axis[j][0]:.9g} {m.jnt_axis[j][1]:.9g} '
+                          f'{m.jnt_axis[j][2]:.9g}"/><limit lower="{lim[0]:.9g}" upper="{lim[1]:.9g}" '
+                          f'effort="1e6" velocity="1e3"/><dynamics damping="0" friction="0"/></joint>')
+            if not last:
+                add_link(child, b, dummy=True)
+                t_prev = np.linalg.inv(shift)  # next joint's anchor is again given in the body frame
+            prev_link = child
+        add_link(bname, b, shift)
+        body_link[b], body_shift[b] = bname, shift
+        for c in range(m.nbody):
+            if c != b and m.body_parentid[c] == b:
+                visit(c, bname, shift)
+
+    free_root = m.body_jntnum[root] > 0 and m.jnt_type[m.body_jntadr[root]] == J.mjJNT_FREE
+    if free_root:  # floating base: the link frame is the body frame, pose set at load time
+        rname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, root)
+        add_link(rname, root)
+        body_link[root], body_shift[root] = rname, np.eye(4)
+        for c in range(m.nbody):
+            if c != root and m.body_parentid[c] == root:
+                visit(c, rname, np.eye(4))
+    else:
+        add_link("base")
+        links[-1] = '<link name="base"><inertial><mass value="0"/><inertia ixx="0" iyy="0" izz="0" ixy="0" ' \
+                    'ixz="0" iyz="0"/></inertial></link>'
+        visit(root, "base", np.eye(4))
+    urdf = f'<?xml version="1.0"?>\n<robot name="{name}">\n' + "\n".join(links + joints) + "\n</robot>\n"
+    return urdf, {"body_link": body_link, "body_shift": body_shift}
+
+
+class BulletSim(TargetSim):
+    """PyBullet twin of the MuJoCo scene. The hand's position actuators are reproduced exactly as MuJoCo defines
+    them (force = gain*ctrl + bias0 + bias1*length + bias2*velocity, clamped to forcerange, mapped to joint torques
+    through the actuator moment) and applied as joint torques each physics step, with the joints' passive damping."""
+
+    sim = "pybullet"
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        m = self.model
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        self.hand_dofs = m.jnt_dofadr[self.joint_ids]
+        moment = np.zeros((m.nu, m.nv))
+        mujoco.mju_sparse2dense(moment, d.actuator_moment, d.moment_rownnz, d.moment_rowadr, d.moment_colind)
+        self.moment = moment[:, self.hand_dofs]
+        if np.abs(np.delete(moment, self.hand_dofs, axis=1)).max(initial=0) > 0:
+            raise qt.InputError("an actuator of the hand drives something other than the hand's joints")
+        self.gain, self.bias = m.actuator_gainprm[:, 0].copy(), m.actuator_biasprm[:, :3].copy()
+        self.ctrl_lo = np.where(m.actuator_ctrllimited, m.actuator_ctrlrange[:, 0], -np.inf)
+        self.ctrl_hi = np.where(m.actuator_ctrllimited, m.actuator_ctrlrange[:, 1], np.inf)
+        self.frc_lo = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 0], -np.inf)
+        self.frc_hi = np.where(m.actuator_forcelimited, m.actuator_forcerange[:, 1], np.inf)
+        self.damping = m.dof_damping[self.hand_dofs].copy()
+        self.stiffness = m.jnt_stiffness[self.joint_ids].copy()
+        self.springref = m.qpos_spring[self.hand_qpos_adr].copy()
+
+        self._tmp = tempfile.mkdtemp(prefix="bullet_scene_")
+        self.client = pb.connect(pb.DIRECT)
+        self._finalizer = weakref.finalize(self, _close_bullet, self.client, self._tmp)
+        for part in ("hand", "object"):
+            if part == "hand" or self.has_object:
+                root = self.hand_root_body if part == "hand" else self.object_body
+                urdf, info = mjcf_to_urdf(m, root, self._tmp, part)
+                with open(os.path.join(self._tmp, f"{part}.urdf"), "w") as f:
+                    f.write(urdf)
+                if part == "hand":
+                    self.body_shift, hand_links = info["body_shift"], info["body_link"]
+        self._load_world()
+        names = {}
+        for i in range(pb.getNumJoints(self.hand_id, physicsClientId=self.client)):
+            ji = pb.getJointInfo(self.hand_id, i, physicsClientId=self.client)
+            names[ji[1].decode()] = i
+            names["link:" + ji[12].decode()] = i
+        self.bullet_joints = [names[n] for n in self.hand.joint_names]
+        self.link_of_body = {b: names.get("link:" + ln, -1) for b, ln in hand_links.items()}
+        self.site_link = [self.link_of_body[m.site_bodyid[s]] for s in self.site_ids]
+        self.site_local = np.array([(np.linalg.inv(self.body_shift[m.site_bodyid[s]]) @ np.r_[m.site_pos[s], 1.0])[:3]
+                                    for s in self.site_ids])
+        self._configure_world()
+
+    def _load_world(self):
+        """(Re)create the world from the URDF files; a fresh world makes every rollout from reset() identical
+        (PyBullet's restoreState keeps contact caches, which changes later steps slightly)."""
+        c, m = self.client, self.model
+        pb.resetSimulation(physicsClientId=c)
+        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setTimeStep(self.timestep, physicsClientId=c)
+        pb.setPhysicsEngineParameter(numSolverIterations=self.phys.bullet_solver_iterations,
+                                     deterministicOverlappingPairs=1, physicsClientId=c)
+        self.hand_id = pb.loadURDF(os.path.join(self._tmp, "hand.urdf"), useFixedBase=True,
+                                   flags=pb.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+        self.object_id = self.table_id = -1
+        if self.has_object:
+            a = self.object_qpos_adr
+            pos, quat = m.qpos0[a:a + 3], m.qpos0[a + 3:a + 7]
+            self.object_id = pb.loadURDF(os.path.join(self._tmp, "object.urdf"), pos.tolist(),
+                                         [*quat[1:], quat[0]], flags=pb.URDF_USE_INERTIA_FROM_FILE,
+                                         physicsClientId=c)
+            tg = m.geom("table").id
+            shape = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=m.geom_size[tg].tolist(), physicsClientId=c)
+            self.table_id = pb.createMultiBody(0, shape, basePosition=m.geom_pos[tg].tolist(), physicsClientId=c)
+
+    def _configure_world(self):
+        c, m = self.client, self.model
+        for i in range(-1, pb.getNumJoints(self.hand_id, physicsClientId=c)):
+            pb.changeDynamics(self.hand_id, i, linearDamping=0, angularDamping=0, physicsClientId=c)
+        for b, li in self.link_of_body.items():  # per-link friction from the MuJoCo geoms
+            gs = range(m.body_geomadr[b], m.body_geomadr[b] + m.body_geomnum[b])
+            fr = [m.geom_friction[g][0] for g in gs if m.geom_contype[g] or m.geom_conaffinity[g]]
+            if fr:
+                pb.changeDynamics(self.hand_id, li, lateralFriction=float(max(fr)), physicsClientId=c)
+        if self.has_object:
+            pb.changeDynamics(self.object_id, -1, linearDamping=0, angularDamping=0,
+                              lateralFriction=self.phys.object_friction, physicsClientId=c)
+            pb.changeDynamics(self.table_id, -1, lateralFriction=self.phys.object_friction, physicsClientId=c)
+        # free the default velocity motors so only our PD torques drive the joints
+        pb.setJointMotorControlArray(self.hand_id, self.bullet_joints, pb.VELOCITY_CONTROL,
+                                     forces=[0.0] * self.nq_hand, physicsClientId=c)
+        for j, q in zip(self.bullet_joints, self.q0, strict=True):
+            pb.resetJointState(self.hand_id, j, float(q), 0.0, physicsClientId=c)
+        self.ctrl = np.clip(self.moment @ self.q0, self.ctrl_lo, self.ctrl_hi)
+
+    def reset(self):
+        self._load_world()
+        self._configure_world()
+
+    def _joint_states(self):
+        st = pb.getJointStates(self.hand_id, self.bullet_joints, physicsClientId=self.client)
+        return np.array([s[0] for s in st]), np.array([s[1] for s in st])
+
+    def step_frame(self, ctrl) -> None:
+        c = self.client
+        self.ctrl = np.clip(np.asarray(ctrl, np.float64), self.ctrl_lo, self.ctrl_hi)
+        for _ in range(self.steps_per_frame):
+            q, qd = self._joint_states()
+            force = self.gain * self.ctrl + self.bias[:, 0] + self.bias[:, 1] * (self.moment @ q) \
+                + self.bias[:, 2] * (self.moment @ qd)
+            tau = self.moment.T @ np.clip(force, self.frc_lo, self.frc_hi) - self.damping * qd \
+                - self.stiffness * (q - self.springref)
+            pb.setJointMotorControlArray(self.hand_id, self.bullet_joints, pb.TORQUE_CONTROL, forces=tau.tolist(),
+                                         physicsClientId=c)
+            pb.stepSimulation(physicsClientId=c)
+        self._check(*self._joint_states())
+
+    def object_pose(self):
+        """Pose of the object's mesh frame (PyBullet reports the base's centre-of-mass frame)."""
+        if not self.has_object:
+            return None
+        c = self.client
+        pos, q = pb.getBasePositionAndOrientation(self.object_id, physicsClientId=c)
+        self._check(pos, q)
+        ipos, iorn = pb.getDynamicsInfo(self.object_id, -1, physicsClientId=c)[3:5]
+        pos, q = pb.multiplyTransforms(pos, q, *pb.invertTransform(ipos, iorn))
+        return np.array(pos), np.array([q[3], q[0], q[1], q[2]])
+
+    def object_velocity(self):
+        c = self.client
+        v, w = pb.getBaseVelocity(self.object_id, physicsClientId=c)
+        com = np.array(pb.getBasePositionAndOrientation(self.object_id, physicsClientId=c)[0])
+        v, w = np.array(v), np.array(w)
+        return v + np.cross(w, self.object_pose()[0] - com), w
+
+    def hand_qpos(self) -> np.ndarray:
+        return self._joint_states()[0]
+
+    def _link_frames(self, links):
+        st = pb.getLinkStates(self.hand_id, links, computeForwardKinematics=True, physicsClientId=self.client)
+        pos = np.array([s[4] for s in st])
+        rot = np.array([np.array(pb.getMatrixFromQuaternion(s[5])).reshape(3, 3) for s in st])
+        return pos, rot
+
+    def keypoints(self) -> np.ndarray:
+        pos, rot = self._link_frames(self.site_link)
+        return np.einsum("kij,kj->ki", rot, self.site_local) + pos
+
+    def body_poses(self):
+        """World pose of every MuJoCo body of the hand (MuJoCo body frames), so body-frame points move alike."""
+        m = self.model
+        pos, rot = np.zeros((m.nbody, 3)), np.tile(np.eye(3), (m.nbody, 1, 1))
+        bodies = [b for b, li in self.link_of_body.items() if li >= 0]
+        lp, lr = self._link_frames([self.link_of_body[b] for b in bodies])
+        for k, b in enumerate(bodies):
+            s = self.body_shift[b]
+            rot[b] = lr[k] @ s[:3, :3].T
+            pos[b] = lp[k] - rot[b] @ s[:3, 3]
+        return pos, rot
+
+    def penetration_mm(self) -> float:
+        if not self.has_object:
+            return 0.0
+        cps = pb.getContactPoints(self.hand_id, self.object_id, physicsClientId=self.client)
+        return max([0.0] + [-1000.0 * cp[8] for cp in cps])
+
+    def get_state(self):
+        return pb.saveState(physicsClientId=self.client), self.ctrl.copy()
+
+    def set_state(self, state) -> None:
+        pb.restoreState(state[0], physicsClientId=self.client)
+        self.ctrl = state[1].copy()
+
+    def close(self):
+        self._finalizer()
+
+
+def _close_bullet(client, tmp):
+    if pb.isConnected(physicsClientId=client):
+        pb.disconnect(physicsClientId=client)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def build_target_sim(hand, demo, sim: str = "mujoco", q0: np.ndarray | None = None, **physics) -> TargetSim:
+    """The realistic simulator of a demo's scene with `hand` starting at joint positions q0 (DESIGN.md §6)."""
+    if sim not in SIMS:
+        raise qt.InputError(f"--sim must be one of {SIMS}, got {sim!r}")
+    phys = physics_from_kwargs(**physics)
+    spec, info = build_scene_spec(hand, demo, phys)
+    cls = MujocoSim if sim == "mujoco" else BulletSim
+    return cls(hand, demo, spec, info, q0, phys)
+
+
+def export_scene(spec: mujoco.MjSpec, out_dir: str) -> str:
+    """Write out_dir/scene.xml that plain MuJoCo loads: every mesh (files the hand referenced, and meshes given
+    by vertices) is written beside it as its own file."""
+    os.makedirs(out_dir, exist_ok=True)
+    s = spec.copy()
+    base = s.modelfiledir or os.getcwd()
+    meshdir = s.meshdir if os.path.isabs(s.meshdir or "") else os.path.join(base, s.meshdir or "")
+    for mesh in s.meshes:
+        name = f"{mesh.name or 'mesh'}_{mesh.id}"
+        if mesh.file:
+            src = mesh.file if os.path.isabs(mesh.file) else os.path.join(meshdir, mesh.file)
+            dst = name + os.path.splitext(src)[1]
+            shutil.copyfile(src, os.path.join(out_dir, dst))
+        else:
+            v = np.asarray(mesh.uservert).reshape(-1, 3)
+            f = np.asarray(mesh.userface).reshape(-1, 3)
+            dst = name + ".obj"
+            trimesh.Trimesh(v, f, process=False).export(os.path.join(out_dir, dst))
+            mesh.uservert, mesh.userface = [], []
+        mesh.file = dst
+    texdir = s.texturedir if os.path.isabs(s.texturedir or "") else os.path.join(base, s.texturedir or "")
+    for tex in s.textures:
+        if tex.file:
+            src = tex.file if os.path.isabs(tex.file) else os.path.join(texdir, tex.file)
+            dst = f"tex_{tex.id}_{os.path.basename(src)}"
+            shutil.copyfile(src, os.path.join(out_dir, dst))
+            tex.file = dst
+    s.meshdir, s.texturedir = "", ""
+    written = [x.file for x in list(s.meshes) + list(s.textures) if x.file]
+    s.assets = {f: open(os.path.join(out_dir, f), "rb").read() for f in written}  # to_xml compiles the spec
+    path = os.path.join(out_dir, "scene.xml")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(s.to_xml())
+    os.replace(tmp, path)
+    return path
+
+
+# ==== REPLAY AND BUFFER ====
+
+
+def replay(sim: TargetSim, ctrl: np.ndarray) -> dict:
+    """Open-loop replay of per-frame PD targets ctrl (T, nu) from reset. Convention (as transfer.pt's ctrl): ctrl[t]
+    is the target for frame t, so frame 0 is the start and the step to frame t+1 holds ctrl[t+1]. Returns per-frame
+    (T) object pose, hand qpos, keypoints, surface points and hand-object penetration."""
+    sim.reset()
+    out = {k: [] for k in ("object_pos", "object_quat", "hand_qpos", "keypoints", "points", "penetration_mm")}
+
+    def record():
+        if sim.has_object:
+            p, q = sim.object_pose()
+            out["object_pos"].append(p)
+            out["object_quat"].append(q)
+        out["hand_qpos"].append(sim.hand_qpos())
+        out["keypoints"].append(sim.keypoints())
+        out["points"].append(sim.surface_points())
+        out["penetration_mm"].append(sim.penetration_mm())
+
+    record()
+    for c in ctrl[1:]:
+        sim.step_frame(c)
+        record()
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def replay_metrics(sim: TargetSim, demo, hand, ctrl: np.ndarray) -> dict:
+    """DESIGN §7 metrics of an open-loop replay against the demo window."""
+    r = replay(sim, ctrl)
+    pen = r["penetration_mm"]
+    metrics = qt.compute_metrics(demo, r["object_pos"], r["object_quat"], robot_keypoints=r["keypoints"],
+                                 human_keypoint_index=hand.human_keypoint_index, robot_points=r["points"],
+                                 penetration=pen)
+    metrics.pop("per_frame", None)
+    return {k: float(v) for k, v in metrics.items() if np.isscalar(v)}
+
+
+def _frame_state(sim: TargetSim) -> np.ndarray:
+    """hand qpos, object pos, quat, linear velocity of the mesh origin, angular velocity (world)."""
+    p, q = sim.object_pose()
+    v, w = sim.object_velocity()
+    return np.concatenate([sim.hand_qpos(), p, q, v, w])
+
+
+def collect(sim: TargetSim, ctrls: np.ndarray, threads: int = 2) -> np.ndarray:
+    """Roll the target simulator out from reset under a batch of per-frame controls (B, T-1, nu) (the steps to
+    frames 1..T-1, i.e. ctrl[1:] of replay's convention); returns per-frame states (B, T, nq_hand + 13)
+    (see _frame_state). MuJoCo runs the batch on `threads` threads (mujoco.rollout);
+    PyBullet one rollout after another."""
+    B, n, _ = ctrls.shape
+    if sim.sim != "mujoco":
+        out = []
+        for c in ctrls:
+            sim.reset()
+            traj = [_frame_state(sim)]
+            for u in c:
+                sim.step_frame(u)
+                traj.append(_frame_state(sim))
+            out.append(traj)
+        return np.asarray(out)
+    from mujoco import rollout as mj_rollout
+
+    m = sim.model
+    sim.reset()
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    x0 = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, sim.data, x0, spec)
+    first = _frame_state(sim)
+    steps = np.repeat(np.asarray(ctrls, np.float64), sim.steps_per_frame, axis=1)
+    datas = [mujoco.MjData(m) for _ in range(max(1, threads))]
+    state, _ = mj_rollout.rollout(m, datas, np.tile(x0, (B, 1)), steps)
+    state = state[:, sim.steps_per_frame - 1::sim.steps_per_frame]  # end of each frame
+    if not np.isfinite(state).all():
+        raise SimDiverged("mujoco rollout diverged (non-finite state)")
+    qpos, qvel = state[..., 1:1 + m.nq], state[..., 1 + m.nq:1 + m.nq + m.nv]
+    a = sim.object_qpos_adr
+    va = m.jnt_dofadr[m.body_jntadr[sim.object_body]]
+    quat = qpos[..., a + 3:a + 7]
+    R = Rotation.from_quat(quat.reshape(-1, 4), scalar_first=True).as_matrix().reshape(*quat.shape[:-1], 3, 3)
+    w = np.einsum("...ij,...j->...i", R, qvel[..., va + 3:va + 6])
+    rest = np.concatenate([qpos[..., sim.hand_qpos_adr], qpos[..., a:a + 3], quat, qvel[..., va:va + 3], w], -1)
+    return np.concatenate([np.broadcast_to(first, (B, 1, first.size)), rest], 1)
+
+
+class ReplayBuffer:
+    """The last `capacity` frame transitions of target-simulator rollouts, kept as whole trajectories (seed: 1,024)."""
+
+    def __init__(self, capacity: int = 1024):
+        self.capacity = capacity
+        self.states, self.ctrls = [], []
+
+    def add(self, states: np.ndarray, ctrls: np.ndarray) -> None:
+        for s, c in zip(states, ctrls, strict=True):
+            self.states.append(s)
+            self.ctrls.append(c)
+        while sum(len(c) for c in self.ctrls) > self.capacity and len(self.ctrls) > 1:
+            self.states.pop(0)
+            self.ctrls.pop(0)
+
+    def __len__(self) -> int:
+        return sum(len(c) for c in self.ctrls)
+
+    def windows(self, length: int) -> list[tuple[int, int]]:
+        """(trajectory, start frame) of every window of `length` transitions."""
+        return [(i, t) for i, c in enumerate(self.ctrls) for t in range(max(1, len(c) - length + 1))]
+
+
+# ==== RESIDUAL PHYSICS ====
+
+# Seed A.2 sizes: regions of 100 (local) / 500 (global) points per side, 128-d type embedding, PointNet
+# [128, 256, 512, 1024], prediction MLP [512, 256, 128].
+SEED_RESIDUAL = dict(local_points=100, global_points=500, type_dim=128, point_hidden=(128, 256, 512, 1024),
+                     head_hidden=(512, 256, 128))
+
+
+@dataclass
+class ResidualConfig:
+    contact_radius: float = 0.01
+    """a hand point closer than this to the object surface (SDF) is a contact for the local network [m]"""
+    max_contacts: int = 16
+    """deepest contacts that get a local residual force per frame"""
+    local_radius: float = 0.05
+    """local contact region radius around each contact (seed 5 cm)"""
+    local_points: int = 8
+    """points per side (hand, object) sampled in a local region by farthest point sampling (seed 100)"""
+    global_radius: float = 0.1
+    """global contact region: object points within this of a contact, hand points within this of the object (10 cm)"""
+    global_points: int = 32
+    """points per side in the global region (seed 500)"""
+    type_dim: int = 8
+    """point type (hand / object) embedding size (seed 128)"""
+    point_hidden: tuple[int, ...] = (32, 64)
+    """PointNet per-point MLP widths (seed 128, 256, 512, 1024)"""
+    head_hidden: tuple[int, ...] = (64, 32)
+    """prediction MLP widths after the max-pool (seed 512, 256, 128)"""
+
+
+def _mlp(sizes, last_zero=False) -> torch.nn.Sequential:
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(torch.nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(torch.nn.ReLU())
+    if last_zero:  # the residual starts at exactly zero: the analytic simulator alone
+        torch.nn.init.zeros_(layers[-1].weight)
+        torch.nn.init.zeros_(layers[-1].bias)
+    return torch.nn.Sequential(*layers)
+
+
+class PointNet(torch.nn.Module):
+    """Per-point MLP, max-pool over the (masked) region, prediction MLP on [pooled, extra] (seed A.2)."""
+
+    def __init__(self, in_dim, point_hidden, extra_dim, head_hidden, out_dim):
+        super().__init__()
+        self.point = _mlp([in_dim, *point_hidden])
+        self.head = _mlp([point_hidden[-1] + extra_dim, *head_hidden, out_dim], last_zero=True)
+
+    def forward(self, feats, mask, extra):
+        h = torch.relu(self.point(feats))
+        h = torch.where(mask[..., None], h, torch.zeros_like(h)).amax(-2)  # relu >= 0: masked points pool as 0
+        return self.head(torch.cat([h, extra], -1))
+
+
+@torch.no_grad()
+def farthest_point_sample(points: torch.Tensor, centre: torch.Tensor, radius: float, k: int):
+    """Per region c: up to k of `points` (N, 3) within `radius` of centre[c] (C, 3), by farthest point sampling
+    started at the point nearest the centre. Returns indices (C, k) and a validity mask (C, k)."""
+    d_c = torch.cdist(centre, points)  # (C, N)
+    inside = d_c <= radius
+    C = len(centre)
+    idx = torch.zeros(C, k, dtype=torch.long)
+    valid = torch.zeros(C, k, dtype=torch.bool)
+    cur = torch.where(inside, d_c, torch.full_like(d_c, np.inf)).argmin(-1)
+    dmin = torch.where(inside, torch.full_like(d_c, np.inf), torch.full_like(d_c, -1.0))
+    for i in range(k):
+        ok = dmin.gather(1, cur[:, None]).squeeze(1) > 0
+        idx[:, i], valid[:, i] = cur, ok
+        dmin = torch.minimum(dmin, torch.where(inside, (points[None] - points[cur][:, None]).norm(dim=-1), dmin))
+        dmin.scatter_(1, cur[:, None], -1.0)
+        cur = dmin.argmax(-1)
+    return idx, valid
+
+
+class ResidualPhysics(torch.nn.Module):
+    """Residual forces for the quasi simulator (seed A.2): a local network gives a force at each contact from its
+    contact region (hand and object points by FPS within local_radius: type embedding, position relative to the
+    contact, velocity relative to the object, object normal), a global network a wrench on the object's centre of
+    mass from the global contact region plus the object's own velocity, gravity direction and height above the
+    table (ours: lets it also correct table contact and damping). Everything in the object's axes, so the networks
+    see the same contact the same way wherever the object is. Output scaled by m*g (force) and m*g*5 cm (torque)."""
+
+    def __init__(self, cfg: ResidualConfig, force_scale: float):
+        super().__init__()
+        self.cfg = cfg
+        self.force_scale, self.torque_scale = float(force_scale), float(force_scale) * 0.05
+        self.embed = torch.nn.Embedding(2, cfg.type_dim)
+        in_dim = cfg.type_dim + 9
+        self.local = PointNet(in_dim, cfg.point_hidden, 7, cfg.head_hidden, 3)
+        self.glob = PointNet(in_dim, cfg.point_hidden, 10, cfg.head_hidden, 6)
+
+    def forward(self, qs, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor) -> torch.Tensor:
+        """World wrench (6,) = force, torque about the centre of mass, for the state and hand points (P, 3)."""
+        cfg, dt = self.cfg, hand.dtype
+        x, q, v, w = state["x"], state["q"], state["v"], state["w"]
+        R = qt.quat_to_mat(q)
+        rh = (hand - x) @ R
+        vh = (hand_vel - v - torch.cross(w.expand_as(hand), hand - x, dim=-1)) @ R
+        d, n = qs.sdf_lookup(rh + qs.com_local)
+        ro = qs.object_points
+        if not hasattr(self, "_obj_normal") or len(self._obj_normal) != len(ro):
+            self._obj_normal = qs.sdf_lookup(ro + qs.com_local)[1].detach()
+        no, vo = self._obj_normal.to(dt), torch.zeros_like(ro)
+        zeros_h = torch.zeros_like(rh)
+        force = torch.zeros(3, dtype=dt)
+        torque = torch.zeros(3, dtype=dt)
+        near = torch.nonzero(d.detach() < cfg.contact_radius).squeeze(1)
+        if len(near):
+            near = near[torch.argsort(d.detach()[near])[:cfg.max_contacts]]
+            pc = rh[near]
+            ih, mh = farthest_point_sample(rh.detach(), pc.detach(), cfg.local_radius, cfg.local_points)
+            io, mo = farthest_point_sample(ro.detach(), pc.detach(), cfg.local_radius, cfg.local_points)
+            types = torch.cat([torch.zeros_like(ih), torch.ones_like(io)], 1)
+            pos = torch.cat([rh[ih], ro[io]], 1)
+            vel = torch.cat([vh[ih], vo[io]], 1)
+            nrm = torch.cat([zeros_h[ih], no[io]], 1)
+            feats = torch.cat([self.embed(types), pos - pc[:, None], vel, nrm], -1)
+            extra = torch.cat([d[near, None] / cfg.contact_radius, n[near], vh[near]], -1)
+            weight = ((cfg.contact_radius - d[near]) / cfg.contact_radius).clamp(0, 1)[:, None]
+            f = self.local(feats, torch.cat([mh, mo], 1), extra) * self.force_scale * weight
+            force = force + f.sum(0)
+            torque = torque + torch.cross(pc, f, dim=-1).sum(0)
+        # global region: object points near any contact, hand points near the object
+        g_hand = torch.nonzero(d.detach() < cfg.global_radius).squeeze(1)
+        centre = torch.zeros(1, 3, dtype=dt)
+        if len(near):
+            dist_o = torch.cdist(ro.detach(), rh.detach()[near]).amin(1)
+            o_in = dist_o <= cfg.global_radius
+        else:
+            o_in = torch.zeros(len(ro), dtype=torch.bool)
+        gh_idx, gh_ok = farthest_point_sample(rh.detach()[g_hand], centre, np.inf, cfg.global_points) \
+            if len(g_hand) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
+        gh_idx = g_hand[gh_idx] if len(g_hand) else gh_idx
+        o_sel = torch.nonzero(o_in).squeeze(1)
+        go_idx, go_ok = farthest_point_sample(ro.detach()[o_sel], centre, np.inf, cfg.global_points) \
+            if len(o_sel) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
+        go_idx = o_sel[go_idx] if len(o_sel) else go_idx
+        types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], 1)
+        pos = torch.cat([rh[gh_idx], ro[go_idx]], 1)
+        vel = torch.cat([vh[gh_idx], vo[go_idx]], 1)
+        nrm = torch.cat([zeros_h[gh_idx], no[go_idx]], 1)
+        feats = torch.cat([self.embed(types), pos, vel, nrm], -1)
+        gap = (x[2] + (ro @ R.T)[:, 2].min() - qs.table_z) if qs.table_z is not None else torch.zeros((), dtype=dt)
+        extra = torch.cat([v @ R, w @ R, R[2] * -1.0, (gap / cfg.global_radius)[None]])[None]
+        g = self.glob(feats, torch.cat([gh_ok, go_ok], 1), extra)[0]
+        force = force + g[:3] * self.force_scale
+        torque = torque + g[3:] * self.torque_scale
+        return torch.cat([R @ force, R @ torque])
+
+
+class CorrectedSim(torch.nn.Module):
+    """QuasiSim + residual physics (+ the control transformation for the target simulator's PD targets).
+    rollout() has QuasiSim.rollout's signature; the residual wrench is recomputed from the state at each frame."""
+
+    def __init__(self, qs, residual: ResidualPhysics, control: ControlTransform | None = None, row: dict | None = None):
+        super().__init__()
+        self.qs, self.residual, self.control = qs, residual, control
+        self.row = row if row is not None else qs.table_row
+        self.fps = qs.fps
+
+    def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
+                use_residual: bool = True) -> dict:
+        qs = self.qs
+        row = self.row if row is None else row
+        T, P = hand_points.shape[:2]
+        hand_points = hand_points.to(qs.sdf_table.dtype)
+        params = qs._point_params(row, P)
+        state = qs.init_state(pos0, quat0, vel0, angvel0, P)
+        poses, wrenches = [qs.pose(state)], []
+        for t in range(T - 1):
+            h0, h1 = hand_points[t], hand_points[t + 1]
+            hv = (h1 - h0) * qs.fps
+            wr = self.residual(qs, state, h0, hv) if use_residual else torch.zeros(6, dtype=h0.dtype)
+            if wrench is not None:
+                wr = wr + wrench[t]
+            wrenches.append(wr)
+            for k in range(qs.substeps):
+                hk = h1 if k == qs.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / qs.substeps)
+                state = qs.step(state, hk, hv, params, wr)
+            poses.append(qs.pose(state))
+        pos, quat = zip(*poses, strict=True)
+        return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state,
+                    wrench=torch.stack(wrenches) if wrenches else torch.zeros(0, 6))
+
+
+# ==== CONTROL TRANSFORMATION ====
+
+
+@dataclass
+class ControlConfig:
+    hand_points: int = 64
+    """hand surface points the geometry encoder sees (a fixed subset of transfer.pt's point set)"""
+    point_hidden: tuple[int, ...] = (64, 64)
+    """per-point feature MLP for hand and object points (seed 128, 128, 128)"""
+    fuse: int = 64
+    """width of the two-layer MLP on the concatenated hand/object features (seed 128)"""
+    head_hidden: tuple[int, ...] = (64, 32)
+    """prediction MLP widths (seed 128, 64)"""
+
+
+class ControlTransform(torch.nn.Module):
+    """Quasi-simulator controls -> target-simulator PD targets (seed C.3): the joint targets of the next frame plus
+    a residual predicted from the hand and object geometry (PointNet-style max-pooled point features, relative to
+    the wrist) and the joint controls (q_t, q_{t+1}, their difference) with the object's pose. It learns what the
+    target's PD servos lose: gravity sag, lag, and the push-back of contact."""
+
+    def __init__(self, cfg: ControlConfig, nq: int, actuated: np.ndarray, ctrl_scale: np.ndarray):
+        super().__init__()
+        self.cfg = cfg
+        ph = cfg.point_hidden
+        self.hand_net, self.obj_net = _mlp([3, *ph]), _mlp([3, *ph])
+        self.fuse = _mlp([2 * ph[-1], cfg.fuse, cfg.fuse])
+        self.head = _mlp([cfg.fuse + 3 * nq + 7, *cfg.head_hidden, len(actuated)], last_zero=True)
+        self.register_buffer("actuated", torch.as_tensor(actuated, dtype=torch.long))
+        self.register_buffer("ctrl_scale", torch.as_tensor(ctrl_scale, dtype=torch.float64))
+
+    def forward(self, q_t, q_next, hand_pts, obj_pts, obj_pose):
+        dt = q_t.dtype
+        wrist = q_t[..., None, :3]
+        h = torch.relu(self.hand_net.to(dt)(hand_pts - wrist)).amax(-2)
+        o = torch.relu(self.obj_net.to(dt)(obj_pts - wrist)).amax(-2)
+        g = torch.relu(self.fuse.to(dt)(torch.cat([h, o], -1)))
+        inp = torch.cat([g, q_t, q_next, 10.0 * (q_next - q_t), obj_pose[..., :3] - q_t[..., :3], obj_pose[..., 3:]],
+                        -1)
+        return q_next[..., self.actuated] + self.head.to(dt)(inp) * self.ctrl_scale.to(dt)
+
+
+def ctrl_scale_of(model: mujoco.MjModel) -> np.ndarray:
+    """Per-actuator residual / exploration scale: 1 cm for slides, 0.05 rad for hinges."""
+    jt = model.jnt_type[model.actuator_trnid[:, 0]]
+    return np.where(jt == mujoco.mjtJoint.mjJNT_SLIDE, 0.01, 0.05)
+
+
+# ==== THE LOOP (seed A.3: buffer -> fit -> optimise controls) ====
+
+
+@dataclass
+class Stage3:
+    """What the loop needs, built once from transfer.pt and the target simulator."""
+
+    hand: object
+    demo: object
+    sim: TargetSim
+    qs: object
+    fk: object
+    point_body: torch.Tensor
+    point_local: torch.Tensor
+    ct_subset: torch.Tensor
+    row: dict
+    corrected: CorrectedSim
+    q_init: torch.Tensor
+
+
+def object_points_world(qs, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+    """The quasi simulator's object surface points (M, 3) at mesh-frame poses (..., 3), (..., 4) -> (..., M, 3)."""
+    R = qt.quat_to_mat(quat)
+    local = qs.object_points + qs.com_local
+    return pos[..., None, :] + local @ R.transpose(-1, -2)
+
+
+def target_ctrl(st: Stage3, q_plan: torch.Tensor, obj_pos, obj_quat) -> torch.Tensor:
+    """PD targets (T, nu) for a planned hand trajectory (T, nq) along a planned object trajectory (T, 3), (T, 4):
+    ctrl[0] = start targets, ctrl[t+1] = control transformation of (q_t, q_{t+1})."""
+    pts = st.fk.transform_points(q_plan[:-1], st.point_body[st.ct_subset], st.point_local[st.ct_subset])
+    obj = object_points_world(st.qs, obj_pos[:-1], obj_quat[:-1])
+    pose = torch.cat([obj_pos[:-1], obj_quat[:-1]], -1)
+    step = st.corrected.control(q_plan[:-1], q_plan[1:], pts, obj, pose)
+    first = q_plan[:1, st.corrected.control.actuated]
+    return torch.cat([first, step])
+
+
+def _quat_err(q, ref):
+    """Rotation error measures of (..., 4) quaternions: squared-angle proxy 4(1 - <q, ref>^2) and angle [deg]."""
+    dot = (q * ref).sum(-1).abs().clamp(max=1.0)
+    return 4 * (1 - dot**2), torch.rad2deg(2 * torch.arccos(dot.detach()))
+
+
+def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_residual=True):
+    """Roll the corrected quasi simulator through a buffer window (recorded hand motion, initial object state) and
+    compare the object's trajectory. Returns (loss, translation error cm (L+1,), rotation error deg (L+1,), wrench)."""
+    nq = st.sim.nq_hand
+    w = torch.as_tensor(states[t0:t0 + length + 1], dtype=torch.float64)
+    q = w[:, :nq]
+    pos, quat, vel, angvel = w[:, nq:nq + 3], w[:, nq + 3:nq + 7], w[:, nq + 7:nq + 10], w[:, nq + 10:nq + 13]
+    with torch.no_grad():
+        pts = st.fk.transform_points(q, st.point_body, st.point_local)
+    out = st.corrected.rollout(pts, st.row, pos[0], quat[0], vel[0], angvel[0], use_residual=use_residual)
+    dp = (out["pos"] - pos).norm(dim=-1)
+    rot_l, rot_deg = _quat_err(out["quat"], quat)
+    loss = ((dp / 0.01) ** 2).mean() + (rot_l / np.deg2rad(5.0) ** 2).mean()
+    return loss, 100 * dp.detach(), rot_deg, out
+
+
+def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int) -> dict:
+    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows."""
+    wins = buf.windows(length)
+    losses = []
+    for k in range(steps):
+        i, t0 = wins[rng.integers(len(wins))]
+        n = min(length, len(buf.ctrls[i]) - t0)
+        loss, _, _, _ = world_model_loss(st, buf.states[i], t0, n)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(st.corrected.residual.parameters(), 10.0)
+        opt.step()
+        if not torch.isfinite(loss):
+            raise SimDiverged("world-model loss is not finite")
+        losses.append(float(loss))
+        writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
+    return {"first": losses[0], "last": float(np.mean(losses[-max(1, steps // 10):]))}
+
+
+def _ct_batch(st: Stage3, buf: ReplayBuffer):
+    """All buffer transitions as control-transformation training pairs."""
+    nq = st.sim.nq_hand
+    S = torch.as_tensor(np.concatenate([s[:-1] for s in buf.states]), dtype=torch.float64)
+    N = torch.as_tensor(np.concatenate([s[1:] for s in buf.states]), dtype=torch.float64)
+    U = torch.as_tensor(np.concatenate(buf.ctrls), dtype=torch.float64)
+    with torch.no_grad():
+        pts = st.fk.transform_points(S[:, :nq], st.point_body[st.ct_subset], st.point_local[st.ct_subset])
+        obj = object_points_world(st.qs, S[:, nq:nq + 3], S[:, nq + 3:nq + 7])
+    return S[:, :nq], N[:, :nq], pts, obj, S[:, nq:nq + 7], U
+
+
+def fit_control(st: Stage3, buf: ReplayBuffer, opt, steps: int, batch: int, rng, writer, step0: int) -> dict:
+    """Supervised inverse model on the buffer: which PD targets took the hand from q_t to q_{t+1} there."""
+    q_t, q_n, pts, obj, pose, U = _ct_batch(st, buf)
+    ct = st.corrected.control
+    losses = []
+    for k in range(steps):
+        idx = torch.as_tensor(rng.integers(len(U), size=min(batch, len(U))))
+        pred = ct(q_t[idx], q_n[idx], pts[idx], obj[idx], pose[idx])
+        loss = (((pred - U[idx]) / ct.ctrl_scale) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+        writer.add_scalar("fit/control_loss", losses[-1], step0 + k)
+    return {"first": losses[0], "last": float(np.mean(losses[-max(1, steps // 10):]))}
+
+
+def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, args, writer, step0: int) -> dict:
+    """Adam on the planned hand trajectory in the corrected quasi simulator: track the demo's object motion, stay
+    near the transferred hand motion (keypoints), keep out of the object."""
+    demo = st.demo
+    ref_pos = torch.as_tensor(demo.object_pos, dtype=torch.float64)
+    ref_quat = torch.as_tensor(demo.object_quat, dtype=torch.float64)
+    with torch.no_grad():
+        kp0 = st.fk.site_positions(st.q_init, st.hand.keypoint_sites)
+    losses = []
+    for k in range(steps):
+        q = qt.project_qpos(st.hand, q_plan)
+        pts = st.fk.transform_points(q, st.point_body, st.point_local)
+        out = st.corrected.rollout(pts, st.row, ref_pos[0], ref_quat[0])
+        rot_l, rot_deg = _quat_err(out["quat"], ref_quat)
+        obj = ((out["pos"] - ref_pos).norm(dim=-1) / 0.01) ** 2 + rot_l / np.deg2rad(5.0) ** 2
+        kp = st.fk.site_positions(q, st.hand.keypoint_sites)
+        hand = (((kp - kp0).norm(dim=-1) / 0.01) ** 2).mean(-1)
+        pen = (st.qs.penetration(pts, out["pos"], out["quat"]) / 0.001).square().mean(-1)
+        loss = obj.mean() + args.w_hand * hand.mean() + args.w_penetration * pen.mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if not torch.isfinite(loss):
+            raise SimDiverged("control optimisation loss is not finite")
+        losses.append(float(loss))
+        writer.add_scalar("ctrl/loss", losses[-1], step0 + k)
+        writer.add_scalar("ctrl/rot_err_deg", float(rot_deg.mean()), step0 + k)
+    return {"first": losses[0], "last": losses[-1], "rot_err_deg": float(rot_deg.mean()),
+            "trans_err_cm": float(100 * (out["pos"] - ref_pos).norm(dim=-1).mean()),
+            "object_pos": out["pos"].detach(), "object_quat": out["quat"].detach()}

@@ -1,0 +1,174 @@
+"""mpc_track.py: evaluated rollouts in the target simulator, replayable export (DESIGN §6), planners, CLI."""
+
+import json
+import pathlib
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+mt = pytest.importorskip("mpc_track", reason="mpc_track's upstream imports (quasisim_transfer, residual_train)")
+qt = pytest.importorskip("quasisim_transfer")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+N = 12  # frames: short clips keep each test to seconds
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return qt.load_hand("eyesight")
+
+
+def box_demo(n=N):
+    """A 5 x 5 x 8 cm box standing 10 cm in front of the palm, rotated 30 deg about z; it should stay put."""
+    box = trimesh.creation.box([0.05, 0.05, 0.08])
+    quat = np.array([np.cos(np.pi / 12), 0, 0, np.sin(np.pi / 12)])
+    # a flat right hand 16 cm up, fingers along +x (wrist to middle tip 18 cm)
+    kp = np.zeros((21, 3), np.float32)
+    for f, y in enumerate((0.04, 0.02, 0.0, -0.02, -0.04)):
+        kp[1 + 4 * f : 5 + 4 * f] = [[x, y, 0.0] for x in (0.07, 0.11, 0.15, 0.18)]
+    kp = np.tile(kp + [0.0, 0.0, 0.16], (n, 1, 1)).astype(np.float32)
+    return SimpleNamespace(fps=30.0, has_object=True, num_frames=n, object_vertices=box.vertices.astype(np.float32),
+                           object_faces=box.faces.astype(np.int32), hand_keypoints=kp, hand_points=None,
+                           object_pos=np.tile([0.1, 0.0, 0.05], (n, 1)).astype(np.float32),
+                           object_quat=np.tile(quat, (n, 1)).astype(np.float32), source="test", path="test")
+
+
+def grasp_ctrl(n=N):
+    """Lower the palm onto the box and curl the fingers: a rollout with contact."""
+    c = np.zeros((n, 15))
+    c[:, 2] = 0.16 - 0.006 * np.arange(n)
+    c[:, 0] = 0.02
+    c[:, 6:] = 0.8 * np.minimum(1.0, np.arange(n) / 10)[:, None]
+    return c
+
+
+def exported_sim(hand, demo, q0, out_dir):
+    sim = mt.build_target_sim(hand, demo, sim="mujoco", q0=q0)
+    mt.use_exported_model(sim, sim.export_scene(str(out_dir)))
+    return sim
+
+
+def test_rollout_export_replays_exactly(hand, tmp_path):
+    demo, ctrl = box_demo(), grasp_ctrl()
+    sim = exported_sim(hand, demo, ctrl[0], tmp_path)
+    ref = mt.Reference.from_demo(demo, hand)
+    traj = mt.run_rollout(sim, "open-loop", ctrl, ref, hand, mt.Args(transfer="x"))
+    assert traj.step_ctrl.shape == ((N - 1) * sim.steps_per_frame, sim.nu)
+    assert traj.step_qpos.shape == ((N - 1) * sim.steps_per_frame + 1, sim.model.nq)
+    assert traj.penetration_mm.max() >= 0 and len(traj.object_pos) == N
+    path = mt.write_rollout(str(tmp_path), sim, traj, "demo.npz")
+    r = np.load(path)
+    assert set(r.files) == {"ctrl", "qpos0", "qvel0", "qpos", "timestep", "steps_per_frame", "object_qpos_adr", "demo"}
+    assert int(r["object_qpos_adr"]) == sim.object_qpos_adr and str(r["demo"]) == "demo.npz"
+    # the hand moved and touched the box: the replay check is not vacuous
+    assert np.abs(r["qpos"][-1] - r["qpos"][0]).max() > 0.05
+    assert mt.replay_error(str(tmp_path)) <= 1e-6
+    # a changed control is caught
+    bad = dict(r)
+    bad["ctrl"] = r["ctrl"].copy()
+    bad["ctrl"][len(bad["ctrl"]) // 2, 2] += 0.01
+    np.savez(path, **bad)
+    assert mt.replay_error(str(tmp_path)) > 1e-6
+
+
+def test_own_stepping_equals_step_frame(hand, tmp_path):
+    """run_rollout steps MuJoCo itself (to record every physics step); it must do exactly what step_frame does."""
+    demo, ctrl = box_demo(), grasp_ctrl()
+    sim = exported_sim(hand, demo, ctrl[0], tmp_path)
+    traj = mt.run_rollout(sim, "open-loop", ctrl, mt.Reference.from_demo(demo, hand), hand, mt.Args(transfer="x"))
+    sim.reset()
+    for k in range(1, N):
+        sim.step_frame(ctrl[k])
+    np.testing.assert_allclose(sim.data.qpos, traj.step_qpos[-1], atol=1e-12)
+    p, q = sim.object_pose()
+    np.testing.assert_allclose(p, traj.object_pos[-1], atol=1e-12)
+
+
+def test_sampling_planner_reads_but_never_writes_the_evaluated_state(hand, tmp_path):
+    demo, ctrl = box_demo(), grasp_ctrl()
+    sim = exported_sim(hand, demo, ctrl[0], tmp_path)
+    args = mt.Args(transfer="x", samples=8, iterations=1, horizon=3, threads=2)
+    planner = mt.SamplingPlanner(sim, ctrl, mt.Reference.from_demo(demo, hand), hand, args)
+    for k in range(1, 4):
+        sim.step_frame(ctrl[k])
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    before = np.empty(mujoco.mj_stateSize(sim.model, spec))
+    mujoco.mj_getState(sim.model, sim.data, before, spec)
+    u = planner(3, sim.data)
+    after = np.empty_like(before)
+    mujoco.mj_getState(sim.model, sim.data, after, spec)
+    np.testing.assert_array_equal(before, after)
+    lo, hi = mt.actuator_limits(sim.model)
+    assert u.shape == (sim.nu,) and np.all(u >= lo) and np.all(u <= hi)
+
+
+def test_sampling_mpc_corrects_what_open_loop_cannot(hand, tmp_path):
+    """The nominal controls hold the palm still, the reference keypoints are 4 cm to the side: closed-loop sampling
+    must move the hand toward them (open-loop replay cannot)."""
+    n = 16
+    demo, ctrl = box_demo(n), np.tile(grasp_ctrl()[0], (n, 1))
+    sim = exported_sim(hand, demo, ctrl[0], tmp_path)
+    ref = mt.Reference.from_demo(demo, hand)
+    ref.keypoints = np.asarray(sim.keypoints())[None].repeat(n, 0) + [0.0, 0.04, 0.0]
+    args = mt.Args(transfer="x", samples=16, iterations=1, horizon=3, threads=2, w_object=0.0, w_keypoint=1.0,
+                   w_nominal=0.0, w_smooth=0.0, noise_root_pos=0.01)
+    err = {}
+    for p in ("open-loop", "sampling"):
+        traj = mt.run_rollout(sim, p, ctrl, ref, hand, args)
+        err[p] = np.linalg.norm(traj.keypoints[-1] - ref.keypoints[-1], axis=-1).mean()
+    assert err["open-loop"] > 0.035
+    assert err["sampling"] < 0.5 * err["open-loop"]
+
+
+def test_quat_angle_deg():
+    q = np.array([np.cos(0.25), np.sin(0.25), 0.0, 0.0])  # 0.5 rad about x
+    assert mt.quat_angle_deg(np.array([1.0, 0, 0, 0]), q) == pytest.approx(np.degrees(0.5))
+    assert mt.quat_angle_deg(q, -q) == pytest.approx(0.0, abs=1e-5)
+
+
+def make_transfer(path, hand, demo, ctrl):
+    """A transfer.pt in the CONTRACT's layout from given controls (a stand-in for quasisim_transfer's stage 2)."""
+    arrays = {k: torch.as_tensor(np.asarray(getattr(demo, k))) for k in
+              ("hand_keypoints", "object_pos", "object_quat", "object_vertices", "object_faces")}
+    torch.save({"kind": "transfer", "version": 1, "args": {}, "demo_path": "test", "demo": arrays,
+                "hand": hand.name, "hand_params": {}, "fps": 30.0, "robot_qpos": torch.as_tensor(ctrl),
+                "ctrl": torch.as_tensor(ctrl)}, path)
+
+
+def test_cli_end_to_end(hand, tmp_path, monkeypatch):
+    demo, ctrl = box_demo(), grasp_ctrl()
+    make_transfer(tmp_path / "transfer.pt", hand, demo, ctrl)
+    monkeypatch.chdir(tmp_path)
+    out = mt.main(mt.Args(transfer="transfer.pt", planner="sampling", run_name="t", samples=8, iterations=1,
+                          horizon=3, threads=2, video=False))
+    res = tmp_path / "runs" / "t" / "result"
+    for f in ("scene.xml", "rollout.npz", "demo.npz", "metrics.json", "errors.png", "frames.npz"):
+        assert (res / f).is_file(), f
+    for k in ("rot_err_deg", "trans_err_cm", "mpjpe_mm", "cd_mm", "success_s1", "success_s2", "success_s3",
+              "penetration_max_mm", "penetration_mean_mm", "wall_s"):
+        assert k in out and np.isfinite(out[k]), k
+    assert out["replay_max_abs_err"] <= 1e-6
+    assert "open_loop" in out and "improvement_vs_open_loop" in out
+    line = (tmp_path / "runs" / "t" / "mpc_track.json").read_text().strip()
+    assert json.loads(line)["rot_err_deg"] == pytest.approx(out["rot_err_deg"])
+    args_json = json.loads((tmp_path / "runs" / "t" / "args.json").read_text())
+    assert list(args_json) == sorted(args_json)
+    check = subprocess.run([sys.executable, str(ROOT / "mpc_track.py"), "--check-replay", str(res)],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+    assert json.loads(check.stdout.strip().splitlines()[-1])["replay_ok"] is True
+
+
+def test_bad_input_exits_2_and_names_the_file(tmp_path):
+    torch.save({"kind": "residual", "version": 1}, tmp_path / "wrong.pt")
+    for arg in ("missing.pt", "wrong.pt"):
+        p = subprocess.run([sys.executable, str(ROOT / "mpc_track.py"), "--transfer", arg, "--run-name", "x"],
+                           capture_output=True, text=True, cwd=tmp_path)
+        assert p.returncode == 2 and arg in p.stderr, p.stderr
+        assert not (tmp_path / "runs").exists()

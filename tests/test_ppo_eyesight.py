@@ -1,0 +1,228 @@
+"""ppo_eyesight.py and assets/eyesight_hand.xml: the hand model, the lift environment, curricula, PPO outputs."""
+
+import json
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import ppo_eyesight as pe
+
+ROOT = pathlib.Path(pe.__file__).resolve().parent
+JOINTS = ["root_x", "root_y", "root_z", "root_rx", "root_ry", "root_rz", "thumb_rot", "thumb_mcp", "thumb_ip",
+          "index_sway", "index_mcp", "index_pip", "middle_sway", "middle_mcp", "middle_pip"]
+
+
+def run_script(*argv, timeout=300):
+    return subprocess.run([sys.executable, str(ROOT / "ppo_eyesight.py"), *argv], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+# ---- the hand ----
+
+
+def test_hand_model_names_and_limits():
+    m = mujoco.MjModel.from_xml_path(str(pe.HAND_XML))
+    assert [m.joint(i).name for i in range(m.njnt)] == JOINTS
+    assert [m.actuator(i).name for i in range(m.nu)] == [f"act_{j}" for j in JOINTS]
+    assert [m.joint(m.actuator_trnid[i, 0]).name for i in range(m.nu)] == JOINTS
+    assert list(m.jnt_type[:3]) == [mujoco.mjtJoint.mjJNT_SLIDE] * 3
+    assert list(m.jnt_type[3:]) == [mujoco.mjtJoint.mjJNT_HINGE] * 12
+    np.testing.assert_allclose(m.jnt_axis[:6], np.vstack([np.eye(3), np.eye(3)]))
+    assert m.actuator_forcelimited.all() and np.isfinite(m.actuator_forcerange).all()
+    assert (m.actuator_forcerange[:, 1] > 0).all()
+    for s in ["kp_tip_thumb", "kp_tip_index", "kp_tip_middle", "kp_wrist_0", "kp_wrist_1", "kp_wrist_2"]:
+        m.site(s)
+    assert [m.sensor(i).name for i in range(m.nsensor)] == ["touch_thumb", "touch_index", "touch_middle"]
+    assert all(m.sensor_type[i] == mujoco.mjtSensor.mjSENS_TOUCH for i in range(m.nsensor))
+    assert m.ngeom >= 10 and (m.geom_contype > 0).all()  # collision geometry on the palm and every link
+    assert 0.2 < m.body_subtreemass[1] < 0.6  # a human-sized hand, in kg
+
+
+def test_hand_composes_with_mjspec_and_fingers_oppose():
+    spec = mujoco.MjSpec()
+    frame = spec.worldbody.add_frame(pos=[0, 0, 0.3])
+    frame.attach_body(mujoco.MjSpec.from_file(str(pe.HAND_XML)).body("palm"), "h/", "")
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    d.qpos[6:] = [1.7, 0.6, 0.6, 0, 1.0, 1.0, 0, 1.0, 1.0]  # thumb under the palm, fingers curled
+    mujoco.mj_forward(m, d)
+    thumb, index = d.site("h/kp_tip_thumb").xpos, d.site("h/kp_tip_index").xpos
+    assert np.linalg.norm(thumb - index) < 0.04  # the thumb can meet the index finger (a pinch)
+    assert thumb[2] < 0.3 - 0.05  # both below the palm
+    assert index[2] < 0.3 - 0.05
+
+
+# ---- environment ----
+
+
+@pytest.mark.parametrize("controller", pe.CONTROLLERS)
+def test_check_env_each_controller(controller):
+    env = gym.make("EyesightLift-v0", controller=controller)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (12 + 12 + 7 + 3,)
+    for _ in range(3):
+        obs, r, term, trunc, info = env.step(env.action_space.sample())
+    assert {"success", "r_target", "r_lifted", "r_contact", "r_success"} <= set(info)
+    env.close()
+
+
+@pytest.mark.parametrize("spec,size", [("joint", 12), ("force", 3), ("torque", 15), ("box", 7), ("control", 12),
+                                       ("history1", 12), ("history4", 48), ("joint+box+randombox", 19),
+                                       ("joint+control+box+force", 34), ("history3+box", 43)])
+def test_obs_token_sizes(spec, size):
+    env = pe.LiftVec(num_envs=2, obs=spec, nthread=1)
+    assert env.obs_dim == size
+    assert env.reset(seed=0).shape == (2, size)
+    assert env.step(np.zeros((2, 12)))[0].shape == (2, size)
+    env.close()
+
+
+def test_obs_contents_match_the_state():
+    env = pe.LiftVec(num_envs=1, obs="joint+box+control+history2", nthread=1)
+    env.reset(seed=0)
+    q_before = env.state[0, 1:1 + env.nq][pe.CONTROLLED].copy()
+    obs = env.step(np.full((1, 12), 0.5))[5][0]
+    q = env.state[0, 1:1 + env.nq]
+    np.testing.assert_allclose(obs[:12], q[pe.CONTROLLED], atol=1e-6)
+    np.testing.assert_allclose(obs[12:19], q[15:22], atol=1e-6)
+    np.testing.assert_allclose(obs[19:31], env.cmd[0], atol=1e-6)
+    np.testing.assert_allclose(obs[31:43], q[pe.CONTROLLED], atol=1e-6)  # history, newest first
+    np.testing.assert_allclose(obs[43:55], q_before, atol=1e-6)
+    env.close()
+
+
+def test_delta_controller_follows_eq_4_1_to_4_4():
+    env = pe.LiftVec(num_envs=1, controller="delta", nthread=1)
+    env.reset(seed=0)
+    a = np.full((1, 12), 2.0)  # clipped to 1
+    env.step(a)
+    expected = np.clip(0.1 * env.half, env.lo, env.hi)
+    expected[:2] = 0.0  # no lateral / forward-backward palm motion
+    np.testing.assert_allclose(env.cmd[0], expected)
+    env.step(-a)
+    np.testing.assert_allclose(env.cmd[0], np.clip(np.zeros(12), env.lo, env.hi), atol=1e-12)
+    q = env.state[0, 1:1 + env.nq]
+    assert abs(q[0]) < 2e-3 and abs(q[1]) < 2e-3  # the palm did not move sideways
+    env.close()
+
+
+def test_scripted_grasp_lifts_block_and_rewards_follow():
+    """The task is physically solvable by contact alone: close thumb and fingers, then raise the palm."""
+    env = pe.LiftVec(num_envs=1, nthread=1)
+    env.reset(seed=0)
+    z0 = env.state[0, 1 + 17]
+    r_first = None
+    for k in range(50):
+        a = np.zeros((1, 12))
+        if k < 15:
+            a[0, 3:6] = [0.81, 0.56, 0.7]
+            a[0, [7, 8, 10, 11]] = [0.74, 0.74, 0.77, 0.77]
+        elif k > 20:
+            a[0, 2] = 0.5
+        _, r, _, trunc, info, _ = env.step(a)
+        r_first = r[0] if r_first is None else r_first
+    assert trunc[0]
+    z_end = info["distance"][0]
+    assert env.state[0, 1 + 17] == pytest.approx(z0)  # auto-reset put the block back
+    assert z_end < 0.05  # lifted most of the 8 cm toward the target
+    assert info["r_lifted"][0] == 0.0 and info["r_contact"][0] == 1.0
+    assert r[0] > r_first
+    env.close()
+
+
+def test_randombox_samples_sizes_and_positions_in_range():
+    env = pe.LiftVec(num_envs=16, obs="joint+box+randombox", nthread=1, seed=3)
+    env.reset(seed=3)
+    sizes = np.array([2 * m.geom_size[m.geom("block").id, 0] for m in env.env_model])
+    assert sizes.min() >= 0.032 - 1e-9 and sizes.max() <= 0.048 + 1e-9 and sizes.std() > 0.002
+    xy = env.state[:, 1 + 15:1 + 17] - np.array(pe.BLOCK_XY)
+    assert np.abs(xy).max() <= 0.015 + 1e-9 and xy.std() > 0.002
+    np.testing.assert_allclose(env.state[:, 1 + 17], sizes / 2)  # resting on the floor
+    env.close()
+
+
+def test_curricula():
+    env = pe.LiftVec(num_envs=2, obs="joint+randombox", nthread=1)
+    prog = pe.Curriculum("progressive", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
+    assert env.pos_range == 0.0 and env.size_min == pytest.approx(0.048)
+    prog.update(5, None)
+    assert env.pos_range == pytest.approx(0.015 * 0.5) and env.size_min == pytest.approx(0.048 - 0.016 * 0.5)
+    prog.update(50, None)
+    assert env.pos_range == pytest.approx(0.015) and env.size_min == pytest.approx(0.032)
+    succ = pe.Curriculum("success", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
+    succ.update(1, 0.5)  # not above the threshold
+    assert succ.level() == 0.0
+    for k in range(12):
+        succ.update(k + 2, 0.9)
+    assert succ.level() == pytest.approx(1.0) and env.size_min == pytest.approx(0.032)
+    env.close()
+
+
+# ---- command line ----
+
+
+@pytest.mark.parametrize("argv,needle", [(["--obs", "joint+bogus"], "bogus"), (["--controller", "torque"], "torque"),
+                                         (["--curriculum", "success"], "randombox"),
+                                         (["--eval-checkpoint", "no/such/agent.pt"], "no/such/agent.pt")])
+def test_bad_input_exits_2_naming_valid_choices(argv, needle):
+    p = run_script(*argv, "--run-name", "pytest_never_written")
+    assert p.returncode == 2, p.stderr
+    assert needle in p.stderr
+    if argv[0] == "--obs":
+        assert "joint" in p.stderr and "history<n>" in p.stderr and "randombox" in p.stderr
+    if argv[0] == "--controller":
+        assert "position, delta, velocity" in p.stderr
+    assert not (ROOT / "runs" / "pytest_never_written").exists()
+
+
+@pytest.fixture(scope="module")
+def short_run():
+    name = "pytest_ppo_short"
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+    p = run_script("--total-timesteps", "4096", "--num-envs", "4", "--run-name", name, "--eval-episodes", "4",
+                   "--nthread", "1")
+    assert p.returncode == 0, p.stderr[-2000:]
+    yield ROOT / "runs" / name, json.loads(p.stdout.strip().splitlines()[-1])
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+
+
+def test_short_run_writes_events_checkpoint_json(short_run):
+    run_dir, res = short_run
+    assert list(run_dir.glob("events.out.tfevents.*"))
+    assert (run_dir / "agent.pt").is_file() and not list(run_dir.glob("*.tmp"))
+    assert json.loads((run_dir / "result.json").read_text()) == res
+    args = json.loads((run_dir / "args.json").read_text())
+    assert list(args) == sorted(args) and args["num_envs"] == 4
+    for k in ("success_rate", "mean_return", "sps", "env_steps", "wall_s"):
+        assert k in res
+    assert res["env_steps"] == 4096
+
+
+def test_checkpoint_loads_weights_only(short_run):
+    ckpt = torch.load(short_run[0] / "agent.pt", weights_only=True)
+    assert ckpt["kind"] == "ppo_eyesight" and ckpt["version"] == 1 and ckpt["args"]["num_envs"] == 4
+    assert ckpt["obs_rms"]["count"] > 4096  # statistics were accumulated over training
+    assert ckpt["obs_rms"]["mean"].shape == (34,) and ckpt["obs_rms"]["mean"].abs().sum() > 0
+    assert ckpt["global_step"] == 4096
+
+
+def test_eval_checkpoint_reproduces_training_normalisation(short_run):
+    run_dir, res = short_run
+    # training's final evaluation used seed + 10000 = 10001; the same seed must give the same numbers
+    p = run_script("--eval-checkpoint", str(run_dir / "agent.pt"), "--eval-episodes", "4", "--seed", "10001")
+    assert p.returncode == 0, p.stderr[-2000:]
+    ev = json.loads(p.stdout.strip().splitlines()[-1])
+    assert ev["first_obs_norm_mean"] == pytest.approx(res["first_obs_norm_mean"], abs=1e-6)
+    assert ev["mean_return"] == pytest.approx(res["mean_return"], abs=1e-6)
+    assert ev["success_rate"] == res["success_rate"]
+    ckpt = torch.load(run_dir / "agent.pt", weights_only=True)
+    assert ev["obs_rms_count"] == pytest.approx(ckpt["obs_rms"]["count"])

@@ -1,0 +1,200 @@
+"""residual_train.py: target simulators (MuJoCo, PyBullet), honest physics, scene export, residual training."""
+
+import pathlib
+from types import SimpleNamespace
+
+import mujoco
+import numpy as np
+import pybullet as pb
+import pytest
+import trimesh
+
+import residual_train as rt
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def hand():
+    """The EyeSight hand MJCF (primitive geoms) in the Hand shape the CONTRACT defines."""
+    xml = (ROOT / "assets" / "eyesight_hand.xml").read_text()
+    m = mujoco.MjModel.from_xml_string(xml)
+    joints = [m.joint(i).name for i in range(m.njnt)]
+    sites = [m.site(i).name for i in range(m.nsite) if m.site(i).name.startswith("kp_")]
+    return SimpleNamespace(name="eyesight", spec_xml=xml, joint_names=joints, keypoint_sites=sites, params={})
+
+
+@pytest.fixture(scope="module")
+def demo():
+    """A 20-frame, 30 fps clip of a 5 x 5 x 8 cm box standing 10 cm in front of the wrist, rotated 30° about z."""
+    # the mesh frame is not the box's principal frame (offset and tilted), so centre-of-mass bookkeeping shows
+    tf = trimesh.transformations.rotation_matrix(0.3, [1, 0, 0])
+    tf[:3, 3] = [0.01, -0.005, 0.0]
+    box = trimesh.creation.box([0.05, 0.05, 0.08], transform=tf)
+    n = 20
+    quat = np.array([np.cos(np.pi / 12), 0, 0, np.sin(np.pi / 12)])
+    return SimpleNamespace(fps=30.0, has_object=True, num_frames=n, object_vertices=box.vertices.astype(np.float32),
+                           object_faces=box.faces.astype(np.int32),
+                           object_pos=np.tile([0.1, 0.0, 0.05], (n, 1)).astype(np.float32),
+                           object_quat=np.tile(quat, (n, 1)).astype(np.float32))
+
+
+def q_start(hand):
+    q = np.zeros(len(hand.joint_names))
+    q[2] = 0.16  # palm 16 cm up, above the box (its top is at 9 cm)
+    return q
+
+
+def grasp_ctrl(hand, k):
+    """Lower the palm onto the box and curl the fingers: a rollout with contact."""
+    c = q_start(hand)
+    c[2] = 0.16 - 0.006 * k
+    c[0] = 0.02
+    c[6:] = 0.8 * min(1.0, k / 10)
+    return c
+
+
+def rollout(sim, hand, frames=20):
+    obj, qs = [], []
+    for k in range(frames):
+        sim.step_frame(grasp_ctrl(hand, k))
+        p, q = sim.object_pose()
+        obj.append(np.r_[p, q])
+        qs.append(sim.hand_qpos())
+    return np.array(obj), np.array(qs)
+
+
+@pytest.mark.parametrize("sim", rt.SIMS)
+def test_scene_builds(hand, demo, sim):
+    s = rt.build_target_sim(hand, demo, sim, q0=q_start(hand))
+    assert s.sim == sim and s.nu == 15 and s.nq_hand == 15
+    assert s.steps_per_frame * s.timestep == pytest.approx(1 / 30)
+    assert s.timestep <= 0.002
+    # table top at the object's lowest point at frame 0 (the frame-0 rotation is about z, so it keeps z)
+    m = s.model
+    tg = m.geom("table").id
+    lowest = demo.object_vertices[:, 2].min() + demo.object_pos[0, 2]
+    assert m.geom_pos[tg][2] + m.geom_size[tg][2] == pytest.approx(lowest, abs=1e-6)
+    # every actuator has a finite force limit
+    assert m.actuator_forcelimited.all() and np.isfinite(m.actuator_forcerange).all()
+    p, q = s.object_pose()
+    np.testing.assert_allclose(p, demo.object_pos[0], atol=1e-6)
+    np.testing.assert_allclose(q, demo.object_quat[0], atol=1e-6)
+    np.testing.assert_allclose(s.hand_qpos(), q_start(hand), atol=1e-9)
+
+
+def test_bullet_kinematics_match_mujoco(hand, demo):
+    """The URDF generated from the compiled MjModel has the same kinematics: random joint positions (root
+    rotations included) give the same keypoints in both simulators."""
+    mj = rt.build_target_sim(hand, demo, "mujoco")
+    bl = rt.build_target_sim(hand, demo, "pybullet")
+    rng = np.random.default_rng(0)
+    lo, hi = mj.model.jnt_range[mj.joint_ids].T
+    for _ in range(5):
+        q = rng.uniform(np.maximum(lo, -1.5), np.minimum(hi, 1.5))
+        mj.data.qpos[mj.hand_qpos_adr] = q
+        mujoco.mj_forward(mj.model, mj.data)
+        for j, v in zip(bl.bullet_joints, q, strict=True):
+            pb.resetJointState(bl.hand_id, j, float(v), 0.0, physicsClientId=bl.client)
+        np.testing.assert_allclose(bl.keypoints(), mj.keypoints(), atol=1e-6)
+        pos, rot = bl.body_poses()
+        hand_b = np.flatnonzero(mj.hand_body_mask)
+        np.testing.assert_allclose(pos[hand_b], mj.data.xpos[hand_b], atol=1e-6)
+        np.testing.assert_allclose(rot[hand_b], mj.data.xmat.reshape(-1, 3, 3)[hand_b], atol=1e-6)
+
+
+@pytest.mark.parametrize("sim", rt.SIMS)
+def test_stepping_is_deterministic_and_moves_the_object_by_contact(hand, demo, sim):
+    a = rt.build_target_sim(hand, demo, sim, q0=q_start(hand))
+    b = rt.build_target_sim(hand, demo, sim, q0=q_start(hand))
+    oa, qa = rollout(a, hand)
+    ob, qb = rollout(b, hand)
+    np.testing.assert_array_equal(oa, ob)
+    np.testing.assert_array_equal(qa, qb)
+    a.reset()  # reset returns to the same start
+    oc, _ = rollout(a, hand)
+    np.testing.assert_array_equal(oa, oc)
+    # the palm pressing down on the box must disturb it (contact works) without blowing up
+    assert np.isfinite(oa).all()
+    assert np.abs(qa[-1, 2] - 0.16) > 0.03
+
+
+@pytest.mark.parametrize("sim", rt.SIMS)
+def test_state_roundtrip(hand, demo, sim):
+    s = rt.build_target_sim(hand, demo, sim, q0=q_start(hand))
+    for k in range(5):
+        s.step_frame(grasp_ctrl(hand, k))
+    st = s.get_state()
+    first, _ = rollout(s, hand, 8)
+    s.set_state(st)
+    again, _ = rollout(s, hand, 8)
+    np.testing.assert_allclose(first, again, atol=1e-9)
+
+
+def test_honest_physics_mujoco(hand, demo):
+    """No constraint, mocap or applied force touches the object, and step_frame writes no state: replaying the
+    same controls with plain mj_step from the initial state reproduces the object's trajectory exactly."""
+    s = rt.build_target_sim(hand, demo, "mujoco", q0=q_start(hand))
+    m = s.model
+    assert m.neq == 0 and m.nmocap == 0
+    assert m.body_parentid[s.object_body] == 0 and m.body_jntnum[s.object_body] == 1
+    assert m.jnt_type[m.body_jntadr[s.object_body]] == mujoco.mjtJoint.mjJNT_FREE
+    obj, _ = rollout(s, hand)
+    assert not s.data.xfrc_applied.any() and not s.data.qfrc_applied.any()
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = s.qpos0, s.qvel0
+    ref = []
+    for k in range(20):
+        d.ctrl[:] = grasp_ctrl(hand, k)
+        for _ in range(s.steps_per_frame):
+            mujoco.mj_step(m, d)
+        a = s.object_qpos_adr
+        ref.append(d.qpos[a:a + 7].copy())
+    np.testing.assert_array_equal(obj, np.array(ref))
+
+
+def test_honest_physics_pybullet(hand, demo, monkeypatch):
+    """During a PyBullet rollout no call sets the object's state, applies a force to it or adds a constraint, and
+    the only bodies driven are the hand's joints (torques)."""
+    s = rt.build_target_sim(hand, demo, "pybullet", q0=q_start(hand))
+    calls = []
+    for name in ("resetBasePositionAndOrientation", "resetBaseVelocity", "applyExternalForce", "applyExternalTorque",
+                 "createConstraint", "resetJointState", "changeConstraint", "restoreState"):
+        monkeypatch.setattr(rt.pb, name, lambda *a, _n=name, **k: calls.append(_n))
+    driven = []
+    real = pb.setJointMotorControlArray
+    monkeypatch.setattr(rt.pb, "setJointMotorControlArray",
+                        lambda body, *a, **k: (driven.append(body), real(body, *a, **k))[1])
+    obj, _ = rollout(s, hand)
+    monkeypatch.undo()
+    assert calls == []
+    assert set(driven) == {s.hand_id}
+    assert pb.getNumConstraints(physicsClientId=s.client) == 0
+    assert np.isfinite(obj).all()
+
+
+def test_export_reloads_in_plain_mujoco(hand, demo, tmp_path):
+    s = rt.build_target_sim(hand, demo, "mujoco", q0=q_start(hand))
+    path = s.export_scene(str(tmp_path / "result"))
+    files = sorted(p.name for p in (tmp_path / "result").iterdir())
+    assert "scene.xml" in files and any(f.endswith(".obj") for f in files)
+    m = mujoco.MjModel.from_xml_path(path)
+    assert (m.nq, m.nu, m.nbody, m.ngeom) == (s.model.nq, s.model.nu, s.model.nbody, s.model.ngeom)
+    # the exported scene steps exactly like the live one
+    d = mujoco.MjData(m)
+    d.qpos[:], d.qvel[:] = s.qpos0, s.qvel0
+    obj, _ = rollout(s, hand, 10)
+    for k in range(10):
+        d.ctrl[:] = grasp_ctrl(hand, k)
+        for _ in range(s.steps_per_frame):
+            mujoco.mj_step(m, d)
+    a = s.object_qpos_adr
+    # (the XML and OBJ text round numbers, so agreement is to rounding, not bitwise)
+    np.testing.assert_allclose(d.qpos[a:a + 7], obj[-1], atol=1e-6)
+
+
+def test_bad_sim_name_is_input_error(hand, demo):
+    with pytest.raises(rt.qt.InputError, match="sim"):
+        rt.build_target_sim(hand, demo, "gazebo")
+    with pytest.raises(rt.qt.InputError, match="unknown physics"):
+        rt.build_target_sim(hand, demo, "mujoco", gravity=3)
