@@ -28,7 +28,9 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from quasisim_transfer import Demo, InputError, compute_metrics, load_hand, render_demo, save_demo
+import quasisim_transfer as qt
+import residual_train as rt
+from quasisim_transfer import Demo, InputError, compute_metrics, load_hand, save_demo
 from residual_train import SimDiverged, build_target_sim
 
 
@@ -40,9 +42,14 @@ class Args:
     """residual.pt written by residual_train.py: its refined controls are replayed / are the MPC's nominal plan"""
     sim: Literal["mujoco", "pybullet"] = "mujoco"
     """target simulator the manipulation is evaluated in"""
-    planner: Literal["open-loop", "sampling"] = "sampling"
-    """open-loop: replay the controls; sampling: predictive sampling (MPPI) over look-ahead copies of the target
-    MuJoCo, rolled out with mujoco.rollout across cores"""
+    planner: Literal["open-loop", "gradient", "sampling"] = "sampling"
+    """open-loop: replay the controls; gradient: the seed's MPC, gradient steps through the corrected quasi simulator
+    from the target's actual state; sampling: predictive sampling (MPPI) over look-ahead copies of the target MuJoCo,
+    rolled out with mujoco.rollout across cores"""
+    model: Literal["residual", "base", "base-soften"] = "residual"
+    """quasi simulator of --planner gradient: residual (corrected: residual physics + control transformation, needs
+    --residual), base (the stiffest analytical quasi simulator, no residual), base-soften (base with contact
+    stiffness, damping and friction sampled in +-soften, randomized smoothing; seed C.2)"""
     run_name: str | None = None
     """output folder under runs/ (default: CleanRL-style mpc_track__<planner>__<seed>__<unix time>)"""
     seed: int = 0
@@ -66,6 +73,18 @@ class Args:
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
     w_nominal: float = 0.01
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
+
+    # ---- gradient planner ----
+    grad_steps: int = 10
+    """gradient steps per frame (seed: 10)"""
+    grad_lr: float = 1e-4
+    """Adam learning rate on the joint-space plan offsets (seed: 1e-4)"""
+    soften: float = 0.1
+    """base-soften: relative range of the sampled contact coefficients (seed: +-10 %)"""
+    soften_samples: int = 4
+    """base-soften: contact-coefficient samples averaged per gradient step"""
+    mpc_points: int = 512
+    """hand points (a fixed random subset of transfer.pt's point set) the gradient planner simulates"""
 
     # ---- sampling planner ----
     samples: int = 32
@@ -145,6 +164,14 @@ def nominal_controls(transfer: dict, residual: dict | None, paths: tuple[str, st
     return ctrl
 
 
+def nominal_qpos(transfer: dict, residual: dict | None, hand, nominal_ctrl: np.ndarray) -> np.ndarray:
+    """The planned hand trajectory (T, nq) the gradient planner perturbs: residual.pt's q_plan when it has one,
+    else transfer.pt's robot_qpos."""
+    if residual is not None and "q_plan" in residual:
+        return as_numpy(residual["q_plan"]).astype(np.float64)
+    return as_numpy(transfer["robot_qpos"]).astype(np.float64)
+
+
 # ==== TRACKING ERRORS ====
 
 
@@ -201,9 +228,9 @@ class SamplingPlanner:
         self.lo, self.hi = actuator_limits(self.model)
         self.plan = np.stack([nominal[min(i, len(nominal) - 1)] for i in range(1, 1 + args.horizon)])
 
-    def __call__(self, n: int, data: mujoco.MjData) -> np.ndarray:
+    def __call__(self, n: int, sim) -> np.ndarray:
         """Controls for the step from frame n to n+1, planned from the evaluated simulation's current state."""
-        a, H, T = self.args, self.args.horizon, len(self.nominal)
+        a, H, T, data = self.args, self.args.horizon, len(self.nominal), sim.data
         frames = np.minimum(np.arange(n + 1, n + 1 + H), T - 1)
         state = np.empty(mujoco.mj_stateSize(self.model, self.spec))
         mujoco.mj_getState(self.model, data, state, self.spec)
@@ -268,6 +295,127 @@ def actuator_limits(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+# ==== GRADIENT PLANNER (the seed's MPC through the corrected quasi simulator) ====
+
+
+@dataclass
+class QuasiModel:
+    """What the gradient planner differentiates through: a quasi simulator with QuasiSim.rollout's signature
+    (hand points (T, P, 3) world, curriculum row, object pose / velocity at frame 0 -> pos (T, 3), quat (T, 4)), the
+    hand's point set and FK, and how a planned hand motion becomes the target simulator's PD targets."""
+
+    rollout: object  # callable(hand_points, row, pos0, quat0, vel0, angvel0) -> dict(pos, quat)
+    row: dict  # contact parameters of the (stiffest) base simulator
+    fk: object  # quasisim_transfer.TorchFK of the hand
+    point_body: torch.Tensor  # (P,) body of each hand point
+    point_local: torch.Tensor  # (P, 3) in its body's frame
+    control: object = None  # callable(q_now (nq,), q_next (nq,), obj_pos (3,), obj_quat (4,)) -> ctrl (nu,); None:
+    # the joint targets themselves (hand_ctrl)
+    soften: float = 0.0  # randomized smoothing: contact stiffness / damping / friction sampled in [1 - s, 1 + s]
+    soften_samples: int = 1
+
+
+def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim) -> QuasiModel:
+    """The gradient planner's quasi simulator. residual: the corrected one of residual.pt (residual physics and
+    control transformation); base / base-soften: transfer.pt's quasi simulator (its S, its last curriculum row) on
+    the target scene's table, as residual_train builds it, without residual or control transformation."""
+    if args.model == "residual":
+        if not args.residual:
+            raise InputError("--planner gradient --model residual needs --residual (or use --model base)")
+        st = rt.load_corrected_sim(args.residual)
+        roll = st.corrected.rollout
+        control = _control_of(st)
+    else:
+        st = rt.build_stage3(transfer, hand, demo, sim, rt.Args())
+        roll = st.qs.rollout
+        control = None
+    g = torch.Generator().manual_seed(args.seed)
+    keep = torch.randperm(len(st.point_body), generator=g)[: args.mpc_points]
+    return QuasiModel(rollout=roll, row=st.row, fk=st.fk, point_body=st.point_body[keep],
+                      point_local=st.point_local[keep], control=control,
+                      soften=args.soften if args.model == "base-soften" else 0.0, soften_samples=args.soften_samples)
+
+
+def _control_of(st):
+    """PD targets of one planned step through the residual stage's control transformation (rt.target_ctrl)."""
+
+    def control(q_now, q_next, obj_pos, obj_quat):
+        q = torch.stack([q_now, q_next])
+        return rt.target_ctrl(st, q, obj_pos[None].expand(2, 3), obj_quat[None].expand(2, 4))[1]
+
+    return control
+
+
+class GradientPlanner:
+    """Seed A.3: at frame n, from the target simulator's actual hand and object state, optimise the next `horizon`
+    frames of the hand motion (joint-space offsets on the nominal plan) through the quasi simulator for
+    `grad_steps` gradient steps; execute the first frame's PD targets; shift the plan."""
+
+    def __init__(self, model: QuasiModel, hand, nominal_q: np.ndarray, ref: Reference, args: Args):
+        self.m, self.hand, self.args, self.ref = model, hand, args, ref
+        self.nominal_q = torch.as_tensor(nominal_q, dtype=torch.float64)
+        self.delta = torch.zeros(args.horizon, self.nominal_q.shape[1], dtype=torch.float64)
+        self.rng = np.random.default_rng(args.seed)
+        jt = qt.hand_model(hand).jnt_type
+        slide = torch.as_tensor(jt == mujoco.mjtJoint.mjJNT_SLIDE)
+        self.scale = torch.where(slide, args.noise_root_pos, args.noise_root_rot).to(torch.float64)
+
+    def rows(self) -> list[dict]:
+        m = self.m
+        if m.soften <= 0:
+            return [m.row]
+        out = []
+        for _ in range(m.soften_samples):
+            r = dict(m.row)
+            for k in ("k_n", "k_d", "k_f"):
+                r[k] = m.row[k] * self.rng.uniform(1 - m.soften, 1 + m.soften)
+            out.append(r)
+        return out
+
+    def __call__(self, n: int, sim) -> np.ndarray:
+        a, m, T = self.args, self.m, len(self.nominal_q)
+        frames = np.minimum(np.arange(n + 1, n + 1 + a.horizon), T - 1)
+        f64 = torch.float64
+        q_now = torch.as_tensor(sim.hand_qpos(), dtype=f64)
+        pos, quat = (torch.as_tensor(x, dtype=f64) for x in sim.object_pose())
+        vel, angvel = (torch.as_tensor(x, dtype=f64) for x in sim.object_velocity())
+        ref_pos = torch.as_tensor(self.ref.object_pos[frames], dtype=f64)
+        ref_quat = torch.as_tensor(self.ref.object_quat[frames], dtype=f64)
+        ref_kp = torch.as_tensor(self.ref.keypoints[frames], dtype=f64)
+        base = self.nominal_q[frames]
+        delta = self.delta.clone().requires_grad_(True)
+        opt = torch.optim.Adam([delta], lr=a.grad_lr)
+        for _ in range(a.grad_steps):
+            loss = self.loss(delta, base, q_now, pos, quat, vel, angvel, ref_pos, ref_quat, ref_kp)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            q_next = qt.project_qpos(self.hand, base[0] + delta[0])
+            ctrl = qt.hand_ctrl(self.hand, q_next) if m.control is None else m.control(q_now, q_next, pos, quat)
+        self.delta = torch.cat([delta.detach()[1:], torch.zeros_like(delta[:1])])
+        return np.asarray(ctrl.detach().numpy(), np.float64)
+
+    def loss(self, delta, base, q_now, pos, quat, vel, angvel, ref_pos, ref_quat, ref_kp) -> torch.Tensor:
+        a, m = self.args, self.m
+        q = qt.project_qpos(self.hand, base + delta)
+        pts = m.fk.transform_points(torch.cat([q_now[None], q]), m.point_body, m.point_local)
+        obj = 0.0
+        rows = self.rows()
+        for row in rows:
+            out = m.rollout(pts, row, pos, quat, vel, angvel)
+            trans_cm = 100 * (out["pos"][1:] - ref_pos).norm(dim=-1)
+            # 4 (1 - <q, q_ref>^2) ~ angle^2 for small angles, with a finite gradient at zero error
+            rot_sq = 4 * (1 - (out["quat"][1:] * ref_quat).sum(-1).square())
+            obj = obj + ((trans_cm / 2.0) ** 2 + rot_sq / np.deg2rad(10.0) ** 2).sum() / len(rows)
+        kp_cm = 100 * (m.fk.site_positions(q, self.hand.keypoint_sites) - ref_kp).norm(dim=-1).mean(-1)
+        smooth = ((torch.diff(torch.cat([q_now[None], q]), dim=0) - torch.diff(torch.cat([q_now[None], base]), dim=0))
+                  / self.scale).square().sum()
+        nominal = (delta / self.scale).square().sum()
+        return a.w_object * obj + a.w_keypoint * ((kp_cm / 3.0) ** 2).sum() + a.w_smooth * smooth \
+            + a.w_nominal * nominal
+
+
 # ==== EVALUATED ROLLOUT ====
 
 
@@ -289,15 +437,15 @@ class Trajectory:
     qvel0: np.ndarray | None = None
 
 
-def run_rollout(sim, planner_name: str, nominal: np.ndarray, ref: Reference, hand, args: Args) -> Trajectory:
-    """Drive the target simulator through the clip, frame by frame, from its reset state. In MuJoCo every physics
-    step is taken here with plain mj_step (PD targets held for steps_per_frame steps, as TargetSim.step_frame does),
-    so the exported ctrl/qpos are exactly what ran."""
+def run_rollout(sim, planner_name: str, nominal: np.ndarray, planner=None) -> Trajectory:
+    """Drive the target simulator through the clip, frame by frame, from its reset state: planner(n, sim) gives the
+    PD targets of the step to frame n+1, or nominal[n+1] is replayed when there is no planner. In MuJoCo every
+    physics step is taken here with plain mj_step (PD targets held for steps_per_frame steps, as
+    TargetSim.step_frame does), so the exported ctrl/qpos are exactly what ran."""
     T = len(nominal)
     t0 = time.time()
     sim.reset()
     mujoco_sim = sim.sim == "mujoco"
-    planner = SamplingPlanner(sim, nominal, ref, hand, args) if planner_name == "sampling" else None
     rec = {k: [] for k in ("pos", "quat", "kp", "pts", "pen", "q", "u")}
     step_ctrl, step_qpos = [], []
     if mujoco_sim:
@@ -317,7 +465,7 @@ def run_rollout(sim, planner_name: str, nominal: np.ndarray, ref: Reference, han
 
     record()
     for n in tqdm(range(T - 1), desc=f"{planner_name} ({sim.sim})", leave=False, disable=None):
-        u = planner(n, sim.data) if planner is not None else nominal[n + 1]
+        u = planner(n, sim) if planner is not None else nominal[n + 1]
         if mujoco_sim:
             for _ in range(sim.steps_per_frame):
                 data.ctrl[:] = u
@@ -446,22 +594,65 @@ def plot_errors(path: str, per_planner: dict[str, dict], fps: float) -> None:
     os.replace(tmp, path)
 
 
-def render_robot_frames(model: mujoco.MjModel, qpos_frames: np.ndarray, look_at: np.ndarray, args: Args) -> np.ndarray:
-    """Offscreen MuJoCo images (T, H, W, 3) of the scene posed at each frame's qpos (no physics is stepped)."""
+HAND_BONES = [(0, 1), (1, 2), (2, 3), (3, 4), (0, 5), (5, 6), (6, 7), (7, 8), (0, 9), (9, 10), (10, 11), (11, 12),
+              (0, 13), (13, 14), (14, 15), (15, 16), (0, 17), (17, 18), (18, 19), (19, 20), (5, 9), (9, 13), (13, 17)]
+
+
+def add_skeleton(scene: mujoco.MjvScene, keypoints: np.ndarray, rgba) -> None:
+    """Draw 21 human keypoints (MANO order) as spheres and bones into a scene about to be rendered."""
+    for a, b in HAND_BONES:
+        if scene.ngeom >= scene.maxgeom:
+            return
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.eye(3).ravel(),
+                            np.asarray(rgba, np.float32))
+        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, 0.004, keypoints[a], keypoints[b])
+        scene.ngeom += 1
+    for p in keypoints:
+        if scene.ngeom >= scene.maxgeom:
+            return
+        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE, np.full(3, 0.006), p,
+                            np.eye(3).ravel(), np.asarray(rgba, np.float32))
+        scene.ngeom += 1
+
+
+def render_video(path: str, scene, qpos_frames: np.ndarray, demo: Demo, args: Args) -> None:
+    """video.mp4 with MuJoCo offscreen rendering, two panels per frame from one camera: left the demo (its object
+    at the demo's pose, the human hand's keypoint skeleton), right the robot run (robot hand and object as simulated,
+    the human skeleton faint for reference)."""
+    import imageio.v2 as imageio
+
+    model = scene.model
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, args.video_width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, args.video_height)
+    model.vis.headlight.ambient[:] = 0.35  # visual settings only: the physics of the model is untouched
+    model.vis.headlight.diffuse[:] = 0.6
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
-    cam.lookat[:] = look_at
-    cam.distance, cam.azimuth, cam.elevation = 0.7, 140.0, -25.0
-    images = []
-    with mujoco.Renderer(model, args.video_height, args.video_width) as renderer:
-        for q in qpos_frames:
+    pts = np.concatenate([np.asarray(demo.object_pos), np.asarray(demo.hand_keypoints).reshape(-1, 3)])
+    cam.lookat[:] = 0.5 * (pts.min(0) + pts.max(0))
+    cam.distance = 1.6 * float(np.ptp(pts, axis=0).max()) + 0.25
+    cam.azimuth, cam.elevation = 150.0, -25.0
+    a = scene.object_qpos_adr
+    root_z = int(scene.hand_qpos_adr[2])
+    tmp = path + ".tmp.mp4"
+    with mujoco.Renderer(model, args.video_height, args.video_width) as r, \
+            imageio.get_writer(tmp, fps=demo.fps, codec="libx264", macro_block_size=16) as writer:
+        for t, q in enumerate(tqdm(qpos_frames, desc="video", leave=False, disable=None)):
+            kp = np.asarray(demo.hand_keypoints[t], np.float64)
             data.qpos[:] = q
-            mujoco.mj_forward(model, data)
-            renderer.update_scene(data, camera=cam)
-            images.append(renderer.render().copy())
-    return np.stack(images)
+            data.qpos[root_z] += 100.0  # the robot hand out of the demo panel
+            data.qpos[a : a + 3], data.qpos[a + 3 : a + 7] = demo.object_pos[t], demo.object_quat[t]
+            mujoco.mj_kinematics(model, data)
+            r.update_scene(data, camera=cam)
+            add_skeleton(r.scene, kp, (0.95, 0.75, 0.6, 1.0))
+            left = r.render().copy()
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            r.update_scene(data, camera=cam)
+            add_skeleton(r.scene, kp, (0.95, 0.75, 0.6, 0.25))
+            writer.append_data(np.concatenate([left, r.render()], axis=1))
+    os.replace(tmp, path)
 
 
 def mujoco_qpos_frames(scene, traj: Trajectory) -> np.ndarray:
@@ -483,6 +674,17 @@ def make_run_dir(args: Args) -> tuple[str, str]:
     with open(os.path.join(run_dir, "args.json"), "w") as f:
         json.dump(asdict(args), f, indent=2, sort_keys=True)
     return name, run_dir
+
+
+def jsonable(o):
+    """json.dump default: numpy arrays and scalars, tensors."""
+    if isinstance(o, torch.Tensor):
+        o = o.detach().cpu().numpy()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def summary(m: dict) -> dict:
@@ -528,7 +730,13 @@ def main(args: Args) -> dict:
         sim = build_target_sim(hand, demo, sim=args.sim, q0=q0)
         if args.sim == "mujoco":
             use_exported_model(sim, sim.export_scene(result_dir))
-        trajs[p] = run_rollout(sim, p, nominal, ref, hand, args)
+        planner = None
+        if p == "sampling":
+            planner = SamplingPlanner(sim, nominal, ref, hand, args)
+        elif p == "gradient":
+            planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim), hand,
+                                      nominal_qpos(transfer, residual, hand, nominal), ref, args)
+        trajs[p] = run_rollout(sim, p, nominal, planner)
         metrics[p] = trajectory_metrics(demo, hand, trajs[p])
         if p == args.planner:
             main_sim = sim
@@ -565,16 +773,15 @@ def main(args: Args) -> dict:
                 writer.add_scalar(f"{p}/{k}", float(v), t)
     plot_errors(os.path.join(result_dir, "errors.png"), metrics, demo.fps)
     if args.video:
-        frames = render_robot_frames(scene.model, mujoco_qpos_frames(scene, traj), ref.object_pos[0], args)
-        render_demo(demo, os.path.join(result_dir, "video.mp4"), robot_frames=frames)
+        render_video(os.path.join(result_dir, "video.mp4"), scene, mujoco_qpos_frames(scene, traj), demo, args)
     out["wall_s"] = time.time() - t_start
     for k, v in out.items():
         if isinstance(v, int | float):
             writer.add_scalar(f"final/{k}", v, 0)
     writer.close()
     with open(os.path.join(result_dir, "metrics.json"), "w") as f:
-        json.dump({"summary": out, "per_planner": metrics}, f, indent=1, default=float)
-    line = json.dumps(out, default=float)
+        json.dump({"summary": out, "per_planner": metrics}, f, indent=1, default=jsonable)
+    line = json.dumps(out, default=jsonable)
     with open(os.path.join(run_dir, "mpc_track.json"), "w") as f:
         f.write(line + "\n")
     print(line)

@@ -56,8 +56,8 @@ class Args:
     """random seed (python, numpy, torch, block sampling)"""
     torch_deterministic: bool = True
     """torch.backends.cudnn.deterministic (CleanRL habit; CPU runs are deterministic anyway)"""
-    torch_threads: int = 2
-    """torch intra-op threads for the PPO update"""
+    torch_threads: int = 1
+    """torch intra-op threads (measured: 2 threads on 2 busy shared cores make the update ~30x slower than 1)"""
 
     # ---- environment (the keyword arguments of EyesightLift-v0) ----
     obs: str = "joint+control+box+force"
@@ -77,6 +77,9 @@ class Args:
     """weight of the lifted term: -1 while the block touches the floor"""
     w_contact: float = 0.25
     """weight of the contact term: 1 while at least one digit touches the block"""
+    w_grasp: float = 0.5
+    """weight of the grasp term (ours, beyond the thesis): 1 while the thumb and the index or middle finger both
+    touch the block, i.e. an opposing grasp; the thesis's contact term alone rewards pushing the block around"""
     w_success: float = 10.0
     """terminal bonus when the block ends the episode within 8 mm of the target (0 disables it)"""
     lift_height: float = 0.08
@@ -181,6 +184,9 @@ PALM_START = (0.0, 0.0, 0.09)  # wrist position at reset: palm down, block under
 BLOCK_XY = (0.07, 0.035)  # nominal block centre in x, y: under the thumb-fingers pinch (measured, scripted closures)
 ROOT_RANGE = ((-0.05, 0.05), (-0.05, 0.05), (-0.06, 0.15))  # palm x, y, z targets relative to PALM_START
 CONTROLLED = np.array([0, 1, 2, 6, 7, 8, 9, 10, 11, 12, 13, 14])  # 12 of the 15 actuators; palm rotation held at 0
+# Reset pose of the 15 joints: thumb partly swung under the palm, fingers half curled, none touching the block, so
+# that the random walk of early delta-control exploration reaches contact (from the open hand it almost never does).
+PREGRASP = np.array([0, 0, 0, 0, 0, 0, 1.0, 0.3, 0.4, 0, 0.6, 0.6, 0, 0.6, 0.6])
 VELOCITY_LIMIT = np.array([0.25, 0.25, 0.25] + [4.0] * 9)  # velocity controller: m/s for the palm, rad/s fingers
 VELOCITY_GAIN = np.array([60.0, 60.0, 60.0] + [0.2] * 9)  # velocity servo gains (N s/m, N m s/rad)
 
@@ -277,7 +283,8 @@ class LiftVec:
 
     def __init__(self, num_envs: int = 16, obs: str = "joint+control+box+force", controller: str = "delta",
                  preset: str = "fast", delta_scale: float = 0.1, w_target: float = 1.0, target_sigma: float = 0.05,
-                 w_lifted: float = 0.5, w_contact: float = 0.25, w_success: float = 10.0, lift_height: float = 0.08,
+                 w_lifted: float = 0.5, w_contact: float = 0.25, w_grasp: float = 0.5, w_success: float = 10.0,
+                 lift_height: float = 0.08,
                  box_size: float = 0.04, box_size_range: tuple[float, float] = (0.032, 0.048),
                  box_pos_range: float = 0.015, nthread: int = 2, seed: int = 0):
         check_choice(controller, CONTROLLERS, "--controller")
@@ -285,7 +292,7 @@ class LiftVec:
         self.tokens, self.randombox = parse_obs(obs)
         self.n, self.controller, self.preset = num_envs, controller, preset
         self.delta_scale, self.lift_height = delta_scale, lift_height
-        self.w = dict(target=w_target, lifted=w_lifted, contact=w_contact, success=w_success)
+        self.w = dict(target=w_target, lifted=w_lifted, contact=w_contact, grasp=w_grasp, success=w_success)
         self.sigma = target_sigma
         self.box_size, self.size_range, self.pos_range_max = box_size, tuple(box_size_range), box_pos_range
         # curriculum-controlled sampling: offsets up to pos_range, sides in [size_min, size_range[1]]
@@ -344,12 +351,13 @@ class LiftVec:
             qa = m.jnt_qposadr[m.joint("block").id]
             d.qpos[qa:qa + 3] = (BLOCK_XY[0] + off[0], BLOCK_XY[1] + off[1], size / 2)
             d.qpos[qa + 3:qa + 7] = (1, 0, 0, 0)
+            d.qpos[:15] = PREGRASP
             mujoco.mj_forward(m, d)
             mujoco.mj_getState(m, d, self.state[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
             self.sens[i] = d.sensordata
             self.env_model[i] = m
             self.target[i] = (BLOCK_XY[0] + off[0], BLOCK_XY[1] + off[1], size / 2 + self.lift_height)
-            self.cmd[i] = 0.0 if self.controller != "position" else np.clip(0.0, self.lo, self.hi)
+            self.cmd[i] = 0.0 if self.controller == "velocity" else PREGRASP[CONTROLLED]
             q = self.state[i, 1:1 + self.nq]
             self.hist[i] = q[CONTROLLED]
             self.t[i] = 0
@@ -385,11 +393,13 @@ class LiftVec:
         block = q[:, 15:18]
         dist = np.linalg.norm(block - self.target, axis=1)
         on_floor = self.sens[:, 0] > 0
-        touching = (self.sens[:, 1:4] > 0).any(1)
+        digit = self.sens[:, 1:4] > 0  # thumb, index, middle touch the block
+        touching = digit.any(1)
+        grasp = digit[:, 0] & digit[:, 1:].any(1)
         truncated = self.t >= EPISODE_STEPS
         success = truncated & (dist < SUCCESS_RADIUS)
         terms = dict(target=np.exp(-((dist / self.sigma) ** 2)), lifted=-on_floor.astype(float),
-                     contact=touching.astype(float), success=success.astype(float))
+                     contact=touching.astype(float), grasp=grasp.astype(float), success=success.astype(float))
         reward = sum(self.w[k] * v for k, v in terms.items())
         self.ep_return += reward
         info = {f"r_{k}": v for k, v in terms.items()}
@@ -557,8 +567,13 @@ class RunningMeanStd:
         self.mean, self.var, self.count = s["mean"].numpy().copy(), s["var"].numpy().copy(), float(s["count"])
 
 
+OBS_STD_FLOOR = 0.05
+"""normalisation std floor: the fixed block's pose and the untouched sensors are constant until the first contact,
+so a plain running std (~0) turns that contact into +-10 inputs and the policy learns to flinch from the block"""
+
+
 def normalize_obs(obs: np.ndarray, rms: RunningMeanStd) -> np.ndarray:
-    return np.clip((obs - rms.mean) / np.sqrt(rms.var + 1e-8), -10.0, 10.0).astype(np.float32)
+    return np.clip((obs - rms.mean) / np.sqrt(rms.var + OBS_STD_FLOOR**2), -10.0, 10.0).astype(np.float32)
 
 
 # ==== CHECKPOINTS, EVALUATION ====
@@ -567,7 +582,7 @@ def normalize_obs(obs: np.ndarray, rms: RunningMeanStd) -> np.ndarray:
 def env_kwargs(args: Args) -> dict:
     """The Args fields that are EyesightLift-v0 / LiftVec keyword arguments."""
     names = ("obs", "controller", "preset", "delta_scale", "w_target", "target_sigma", "w_lifted", "w_contact",
-             "w_success", "lift_height", "box_size", "box_size_range", "box_pos_range", "nthread")
+             "w_grasp", "w_success", "lift_height", "box_size", "box_size_range", "box_pos_range", "nthread")
     return {k: getattr(args, k) for k in names}
 
 
@@ -725,7 +740,7 @@ def train(args: Args) -> dict:
             val_buf[step], act_buf[step], logp_buf[step] = value.flatten(), action, logprob
             raw_obs, reward, terminated, truncated, info, _ = env.step(action.numpy())
             done = terminated | truncated
-            for k in ("r_target", "r_lifted", "r_contact", "r_success"):
+            for k in ("r_target", "r_lifted", "r_contact", "r_grasp", "r_success"):
                 terms_sum[k] = terms_sum.get(k, 0.0) + float(info[k].mean()) / args.num_steps
             if args.norm_reward:
                 ret_acc = ret_acc * args.gamma + reward

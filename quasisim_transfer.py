@@ -32,6 +32,7 @@ import scipy.sparse.csgraph
 import scipy.spatial
 import scipy.spatial.transform
 import torch
+import tqdm
 import trimesh
 import tyro
 
@@ -660,6 +661,34 @@ def window_demo(demo: Demo, sl: slice, label: str) -> Demo:
     return out
 
 
+REAL_DATA_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), os.pardir, "shared", "data")
+
+
+def _print_json_line(figures: dict) -> dict:
+    """The final JSON line of a command that writes no run folder (export, render, list)."""
+    print(json.dumps(figures, sort_keys=True))
+    return figures
+
+
+def list_demos(data_dir: str = REAL_DATA_DIR) -> dict:
+    """Print every demo spec that load_demo accepts here: the synthetic TASK:OBJECT pairs and the real recordings
+    found in data_dir (DexMV folders, TACO / MediaPipe pickles, demo-v1 files)."""
+    synthetic = [f"synthetic:{t}:{o}" for t in SYNTHETIC_TASKS for o in SYNTHETIC_OBJECTS]
+    real = []
+    if os.path.isdir(data_dir):
+        for dirpath, dirnames, filenames in os.walk(data_dir):
+            dirnames.sort()
+            if "hand_pose" in dirnames and "object_pose" in dirnames:
+                real.append(os.path.relpath(dirpath))
+                dirnames.clear()
+                continue
+            real += [os.path.relpath(os.path.join(dirpath, f)) for f in sorted(filenames)
+                     if f.endswith((".pkl", ".npz"))]
+    for spec in synthetic + real:
+        print(spec)
+    return _print_json_line({"synthetic": synthetic, "real": real})
+
+
 def load_demo(spec: str, frames: str | None = None, mano_dir: str | None = None) -> Demo:
     """A demo-v1 .npz, a DexMV folder, a TACO .pkl, a MediaPipe .pkl, a GRAB .npz / ARCTIC .mano.npy (with smplx and
     MANO files), or "synthetic:TASK:OBJECT"; validated, then cut to `frames` ("START:END")."""
@@ -772,6 +801,7 @@ def _shadow_spec() -> mujoco.MjSpec:
     mesh_dir = (hand_dir / src.meshdir).resolve()
     spec = mujoco.MjSpec()
     spec.modelname = "shadow_hand"
+    spec.compiler.degree = False
     root = _add_root(spec, "hand_root", mass=0.9, radius=0.1)
     root.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.005, 0, 0], contype=0, conaffinity=0, group=3, mass=0.05)
     # shadow wrist frame (fingers +z, thumb +x, palm -y) -> root frame (fingers +x, thumb +y, palm -z)
@@ -844,6 +874,7 @@ def _human_spec(palm, bones) -> mujoco.MjSpec:
     s = np.linalg.norm(palm[2]) / 0.094
     spec = mujoco.MjSpec()
     spec.modelname = "human_hand"
+    spec.compiler.degree = False
     spec.compiler.autolimits = True
     root = _add_root(spec, "palm", mass=0.45, radius=0.08)
     site = {"size": [0.004 * s, 0, 0], "group": 3}
@@ -903,8 +934,10 @@ def load_hand(name: str, **params) -> Hand:
     if name not in HAND_NAMES:
         raise InputError(f"--hand: unknown hand {name!r} (choose from {', '.join(HAND_NAMES)})")
     if name == "human":
-        params = {"palm": np.asarray(params.pop("palm", HUMAN_PALM), float).reshape(5, 3).tolist(),
-                  "bones": np.asarray(params.pop("bones", HUMAN_BONES), float).reshape(15).tolist(), **params}
+        # micrometres: what the MJCF text keeps, so params and model agree exactly
+        params = {"palm": np.asarray(params.pop("palm", HUMAN_PALM), float).reshape(5, 3).round(6).tolist(),
+                  "bones": np.asarray(params.pop("bones", HUMAN_BONES), float).reshape(15).round(6).tolist(),
+                  **params}
     if set(params) - ({"palm", "bones"} if name == "human" else set()):
         raise InputError(f"load_hand({name!r}): unknown parameters {sorted(params)}")
     if name == "shadow":
@@ -1231,7 +1264,191 @@ def sample_surface_points(hand: Hand, n: int, seed: int = 0) -> tuple[torch.Tens
     return torch.as_tensor(bodies[pick], dtype=torch.long), torch.as_tensor(points[pick], dtype=torch.float32)
 
 
+HUMAN_BONE_PAIRS = ((1, 2), (2, 3), (3, 4), (5, 6), (6, 7), (7, 8), (9, 10), (10, 11), (11, 12), (13, 14), (14, 15),
+                    (15, 16), (17, 18), (18, 19), (19, 20))
+
+
+def _check_keypoints(keypoints, what: str) -> np.ndarray:
+    kp = np.asarray(keypoints, dtype=np.float64)
+    if kp.ndim != 3 or kp.shape[1:] != (21, 3) or len(kp) == 0:
+        raise InputError(f"{what}: hand keypoints must be (T, 21, 3), got {kp.shape}")
+    if not np.isfinite(kp).all():
+        raise InputError(f"{what}: hand keypoints contain NaN or inf")
+    return kp
+
+
+def palm_frames(keypoints: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) palm frames of human keypoints (T, 21, 3), columns x (wrist -> middle MCP), y (little -> index MCP,
+    orthogonalised), z = x * y (back of a right hand): the human hand's root frame."""
+    x = keypoints[:, 9] - keypoints[:, 0]
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    y = keypoints[:, 5] - keypoints[:, 17]
+    y = y - x * (y * x).sum(-1, keepdims=True)
+    y = y / np.linalg.norm(y, axis=-1, keepdims=True)
+    return np.stack([x, y, np.cross(x, y)], axis=-1)
+
+
+def human_hand_params(keypoints: np.ndarray) -> dict:
+    """The human hand's shape for a clip: palm keypoints (1, 5, 9, 13, 17) in the palm frame and the 15 phalanx
+    lengths, each the median over frames (robust to the poor frames of video estimates)."""
+    kp = _check_keypoints(keypoints, "human_hand_params")
+    local = np.einsum("tji,tkj->tki", palm_frames(kp), kp - kp[:, :1])
+    bones = [np.median(np.linalg.norm(kp[:, a] - kp[:, b], axis=-1)) for a, b in HUMAN_BONE_PAIRS]
+    return {"palm": np.median(local[:, [1, 5, 9, 13, 17]], axis=0).tolist(), "bones": [float(b) for b in bones]}
+
+
+def _euler_xyz(r: np.ndarray) -> np.ndarray:
+    """Angles (..., 3) of R = Rx(a) Ry(b) Rz(c) -- root_rx, root_ry, root_rz applied in sequence."""
+    a = np.arctan2(-r[..., 1, 2], r[..., 2, 2])
+    b = np.arcsin(np.clip(r[..., 0, 2], -1.0, 1.0))
+    c = np.arctan2(-r[..., 0, 1], r[..., 0, 0])
+    return np.stack([a, b, c], axis=-1)
+
+
+def _root_init(hand: Hand, fk: TorchFK, q_rest: np.ndarray, robot_sites, human_points: np.ndarray) -> np.ndarray:
+    """Per-frame root pose (T, 6) placing the hand's sites (at q_rest, root at zero) onto human points (T, K, 3) by
+    a rigid least-squares fit (Kabsch); angles unwrapped over time and shifted by 2 pi into the root's range."""
+    src = fk.site_positions(torch.as_tensor(q_rest), robot_sites).numpy()
+    cs, ch = src.mean(0), human_points.mean(1)
+    h = np.einsum("ki,tkj->tij", src - cs, human_points - ch[:, None])
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(np.swapaxes(vt, 1, 2) @ np.swapaxes(u, 1, 2)))
+    fix = np.ones((len(h), 3))
+    fix[:, 2] = d
+    r = np.swapaxes(vt, 1, 2) @ (fix[:, :, None] * np.swapaxes(u, 1, 2))
+    ang = np.unwrap(_euler_xyz(r), axis=0)
+    lo, hi = hand.joint_range[3:6, 0], hand.joint_range[3:6, 1]
+    finite = np.isfinite(lo) & np.isfinite(hi)
+    centre = np.where(finite, 0.5 * (np.where(finite, lo, 0.0) + np.where(finite, hi, 0.0)), 0.0)
+    ang -= 2 * np.pi * np.round((ang.mean(0) - centre) / (2 * np.pi))
+    return np.concatenate([ch - np.einsum("tij,j->ti", r, cs), ang], axis=1)
+
+
+def _track_sites(hand: Hand, fk: TorchFK, q0: np.ndarray, sites, target: np.ndarray, weight: np.ndarray, iters: int,
+                 smooth: float, lr: float) -> tuple[np.ndarray, float]:
+    """Joint trajectory (T, nq) whose sites follow target (T, K, 3): all frames at once with Adam on
+    mean weighted squared keypoint error (mm^2) + smooth * mean squared site acceleration (mm^2 per frame^2) +
+    1e-2 * smooth * mean squared joint acceleration (rad^2), projected onto the joint limits after every step."""
+    tgt = torch.as_tensor(target * 1000.0, dtype=torch.float32)
+    w = torch.as_tensor(weight / weight.mean(), dtype=torch.float32)
+    q0 = project_qpos(hand, torch.as_tensor(q0, dtype=torch.float32))
+    trans = q0[:, :3].clone().requires_grad_()
+    rest = q0[:, 3:].clone().requires_grad_()
+    opt = torch.optim.Adam([{"params": [trans], "lr": lr * 0.02}, {"params": [rest], "lr": lr}])
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=lr * 0.02)
+    loss = torch.zeros(())
+    for _ in tqdm.trange(iters, desc=f"IK {hand.name}", leave=False, disable=len(target) * iters < 100_000):
+        q = project_qpos(hand, torch.cat([trans, rest], 1))
+        x = fk.site_positions(q, sites) * 1000.0
+        loss = (((x - tgt) ** 2).sum(-1) * w).mean()
+        if smooth > 0 and len(q) > 2:
+            loss = loss + smooth * ((x[2:] - 2 * x[1:-1] + x[:-2]) ** 2).sum(-1).mean()
+            loss = loss + 1e-2 * smooth * ((q[2:, 3:] - 2 * q[1:-1, 3:] + q[:-2, 3:]) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        loss = loss.detach()
+        opt.step()
+        sched.step()
+        with torch.no_grad():
+            q = project_qpos(hand, torch.cat([trans, rest], 1), couple=False)
+            trans.copy_(q[:, :3])
+            rest.copy_(q[:, 3:])
+    if not torch.isfinite(loss):
+        raise RuntimeError(f"IK of hand {hand.name} diverged (loss {loss.item()})")
+    with torch.no_grad():
+        q = project_qpos(hand, torch.cat([trans, rest], 1).double())
+    return q.numpy(), loss.item()
+
+
+def _rest_pose(hand: Hand, n: int) -> np.ndarray:
+    lo, hi = hand.joint_range[:, 0], hand.joint_range[:, 1]
+    q = np.clip(np.zeros(len(lo)), lo, hi)
+    return np.repeat(q[None], n, axis=0)
+
+
+def fit_human_hand(keypoints, iters: int = 300, smooth: float = 0.1, lr: float = 0.05) -> tuple[Hand, np.ndarray, dict]:
+    """The seed's 'dynamic MANO' step without MANO: the human hand scaled to the clip (human_hand_params), then IK of
+    all 21 keypoints over all frames at once (joint limits, temporal smoothness). Returns (hand, q (T, nq), info)
+    with the keypoint error after fitting (mm, mean and max) and the fit's frames per second."""
+    kp = _check_keypoints(keypoints, "fit_human_hand")
+    t0 = time.perf_counter()
+    hand = load_hand("human", **human_hand_params(kp))
+    fk = TorchFK(hand)
+    q0 = _rest_pose(hand, len(kp))
+    # the palm is rigid and its keypoints are the root frame's: the root starts from the observed palm pose
+    q0[:, :6] = _root_init(hand, fk, q0[0], [HUMAN_KEYPOINT_SITES[i] for i in (0, 1, 5, 9, 13, 17)],
+                           kp[:, [0, 1, 5, 9, 13, 17]])
+    q, loss = _track_sites(hand, fk, q0, HUMAN_KEYPOINT_SITES, kp, np.ones(21), iters, smooth, lr)
+    wall = time.perf_counter() - t0
+    err = np.linalg.norm(fk.site_positions(torch.as_tensor(q), HUMAN_KEYPOINT_SITES).numpy() - kp, axis=-1) * 1000
+    # a right hand's fingers curl toward -z of its palm frame; mostly +z means mirrored (left-hand) keypoints
+    curl = np.einsum("tji,tkj->tki", palm_frames(kp), kp[:, [8, 12, 16, 20]] - kp[:, :1])[..., 2].mean(1)
+    info = {
+        "keypoint_err_mean_mm": float(err.mean()),
+        "keypoint_err_max_mm": float(err.max()),
+        "keypoint_err_p95_mm": float(np.percentile(err, 95)),
+        "keypoint_err_per_joint_mm": err.mean(0).round(2).tolist(),
+        "mirrored_frames_fraction": float((curl > 0.01).mean()),
+        "frames": len(kp),
+        "frames_per_s": len(kp) / wall,
+        "wall_s": wall,
+        "iters": iters,
+        "loss": loss,
+        **limit_violations(hand, q),
+    }
+    return hand, q, info
+
+
+def _jerk(x: np.ndarray, fps: float) -> float:
+    """Mean norm over the last axis of the third difference of x (T, ..., D) along time, in units per s^3."""
+    if len(x) < 4:
+        return 0.0
+    return float(np.linalg.norm(np.diff(x, n=3, axis=0) * fps**3, axis=-1).mean())
+
+
+def retarget(hand: Hand, human_keypoints, iters: int = 300, smooth: float = 0.1, lr: float = 0.05,
+             fps: float = 30.0) -> tuple[np.ndarray, dict]:
+    """Kinematic retargeting with the seed's sparse correspondences (A.3): the hand's keypoint sites (fingertips it
+    has + 3 wrist points) track the human keypoints they match, all frames at once, joint limits and couplings held
+    by projection (zero violations), temporally smooth. Returns q (T, nq) and info: fingertip and wrist errors (mm),
+    limit violations counted by MuJoCo, jerk of the robot's fingertips and of the human's (m/s^3) and of the
+    finger joints (rad/s^3)."""
+    kp = _check_keypoints(human_keypoints, "retarget")
+    t0 = time.perf_counter()
+    fk = TorchFK(hand)
+    target = kp[:, hand.human_keypoint_index]
+    q0 = _rest_pose(hand, len(kp))
+    wrist = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_wrist")]
+    q0[:, :6] = _root_init(hand, fk, q0[0], [hand.keypoint_sites[i] for i in wrist], target[:, wrist])
+    q, loss = _track_sites(hand, fk, q0, hand.keypoint_sites, target, np.ones(len(hand.keypoint_sites)), iters,
+                           smooth, lr)
+    wall = time.perf_counter() - t0
+    x = fk.site_positions(torch.as_tensor(q), hand.keypoint_sites).numpy()
+    err = np.linalg.norm(x - target, axis=-1) * 1000
+    tips = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")]
+    info = {
+        "fingertip_err_mean_mm": float(err[:, tips].mean()),
+        "fingertip_err_max_mm": float(err[:, tips].max()),
+        "fingertip_err_per_tip_mm": err[:, tips].mean(0).round(2).tolist(),
+        "wrist_err_mean_mm": float(err[:, wrist].mean()),
+        "keypoint_err_mean_mm": float(err.mean()),
+        "jerk_tip_m_s3": _jerk(x[:, tips], fps),
+        "jerk_human_tip_m_s3": _jerk(target[:, tips], fps),
+        "jerk_joint_rad_s3": _jerk(q[:, 6:, None], fps),
+        "frames": len(kp),
+        "frames_per_s": len(kp) / wall,
+        "wall_s": wall,
+        "iters": iters,
+        "loss": loss,
+        **limit_violations(hand, q),
+    }
+    return q, info
+
+
 # ==== SYNTHETIC DEMOS ====
+
+SYNTHETIC_TASKS = ("lift", "rotate", "slide", "place")
+SYNTHETIC_OBJECTS = ("box", "cylinder", "duck", "mug")
 
 
 # ==== METRICS ====
@@ -1320,7 +1537,9 @@ def compute_metrics(demo: Demo, object_pos=None, object_quat=None, robot_keypoin
 # must keep the hand out of the object (penetration loss); residual_train.py learns what this leaves out. In the
 # relaxed stage each point adds a free offset alpha*a_i (seed eq. 5 at quasi-static equilibrium, unit attachment
 # stiffness, contact reaction on the point neglected). Contact: per point, active when sdf < d_c, normal spring-damper
-# and a tangential spring on the displacement since contact began, Coulomb-limited (tanh). Each point carries 1/P of
+# and a tangential spring on the displacement since contact began, Coulomb-limited (tanh);
+# the on/off switch is a softplus of width contact_smoothing for the hand (gradients reach points just outside
+# d_c) and 10 um for the table (a wider one would float the object on the force's tail). Each point carries 1/P of
 # the stiffness: k_n, k_d, k_f are whole-hand values (the stiffness if every point were in contact), so a row means
 # the same for 200 or 2,000 points. The object is integrated linearly implicitly (Baraff-Witkin: contact stiffness and
 # damping enter a 6x6 solve per substep), which is what keeps k_n = 4e6 stable at a few substeps per 30 fps frame.
@@ -1425,8 +1644,8 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
 
     Unsigned distance: nearest of dense surface samples (cKDTree; error ~ spacing/8). Sign: next to the surface
     (within 1.5 voxels) from the nearest sample's face normal; elsewhere per connected region of the off-surface
-    voxels by a vote of generalized winding numbers, falling back to per-voxel winding numbers where a region's vote
-    is split (a hole joins inside and outside). Returns numpy arrays: values (nx,ny,nz) [m, negative inside],
+    voxels by generalized winding numbers at up to 1,024 random voxels of the region, and at every voxel of a region
+    whose probes disagree (a hole joins inside and outside). Returns numpy arrays: values (nx,ny,nz) [m, negative inside],
     grad (nx,ny,nz,3), origin (3,), spacing, build_s."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
@@ -1455,12 +1674,9 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
     rng = np.random.default_rng(seed)
     for region in range(1, n_regions + 1):
         idx = np.flatnonzero(labels == region)
-        probe = rng.choice(idx, min(len(idx), 32), replace=False)
+        probe = rng.choice(idx, min(len(idx), 1024), replace=False)
         vote = (_winding_numbers(grid[probe], tri) > 0.5).mean()
-        if 0.1 < vote < 0.9:
-            inside[idx] = _winding_numbers(grid[idx], tri) > 0.5
-        else:
-            inside[idx] = vote >= 0.5
+        inside[idx] = _winding_numbers(grid[idx], tri) > 0.5 if 0 < vote < 1 else vote > 0.5
     values = np.where(inside, -dist, dist).reshape(shape)
     sdf = dict(values=values.astype(np.float32), grad=np.stack(np.gradient(values, spacing), -1).astype(np.float32),
                origin=lo, spacing=float(spacing), build_s=time.perf_counter() - t0)
@@ -1537,7 +1753,7 @@ class QuasiSim(torch.nn.Module):
         self.register_buffer("sdf_bits", torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) > 0)
         self.register_buffer("q2r", torch.tensor(_Q2R.T, dtype=dtype))
         self.register_buffer("q2w", torch.tensor(_Q2W, dtype=dtype))
-        self.register_buffer("skew", torch.tensor(_SKEW, dtype=dtype))
+        self.register_buffer("neg_skew", torch.tensor(-_SKEW, dtype=dtype))
         self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=dtype))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
@@ -1615,6 +1831,7 @@ class QuasiSim(torch.nn.Module):
             hand = row[name] / share if name.startswith("k") else row[name]
             table = (tab[name] / n_o if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
             out.append(torch.cat([torch.full((num_points,), hand, dtype=dt), torch.full((n_o,), table, dtype=dt)]))
+        self.beta_pts = torch.cat([torch.full((num_points,), self.beta, dtype=dt), torch.full((n_o,), 1e5, dtype=dt)])
         return tuple(out)
 
     def step(self, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor, params: tuple, S: dict,
@@ -1631,9 +1848,9 @@ class QuasiSim(torch.nn.Module):
         r = torch.cat([r_h, r_t])
         u = torch.cat([n_h @ -R.T, self.up_t])  # direction of the push on the object
         d_t = r_t[:, 2] + (x[2] - self.table_z) if self.table_z is not None else self.far_t
-        pen = dc - torch.cat([d_h, d_t])
-        sp = torch.nn.functional.softplus(pen, beta=self.beta)
-        act = torch.sigmoid(self.beta * pen)
+        bpen = self.beta_pts * (dc - torch.cat([d_h, d_t]))
+        sp = torch.nn.functional.softplus(bpen) / self.beta_pts
+        act = torch.sigmoid(bpen)
         vo = torch.cat([hand_vel, torch.zeros_like(r_t)])
         vn_o = (vo * u).sum(-1, keepdim=True)
         s = state["s"]
@@ -1642,7 +1859,7 @@ class QuasiSim(torch.nn.Module):
         f0 = u * (kn * sp + kd * act * vn_o.squeeze(1))[:, None] - kfe * (s_t - dt * (vo - vn_o * u))
         a = (dt * kn + kd) * act
         b = dt * kfe.squeeze(1)
-        jac = torch.cat([self.eye3.expand(len(r), 3, 3), (r @ self.skew).reshape(-1, 3, 3)], -1)  # v_pt = jac @ vw
+        jac = torch.cat([self.eye3.expand(len(r), 3, 3), (r @ self.neg_skew).reshape(-1, 3, 3)], -1)  # v + w x r
         uj = (u[:, None] @ jac).squeeze(1)
         m, iw = S["mass"], (R * S["inertia_diag"]) @ R.T
         mass6 = torch.block_diag(m * self.eye3, iw)
@@ -1662,7 +1879,7 @@ class QuasiSim(torch.nn.Module):
         lim = (mu * fn)[:, None] + 1e-12
         ratio = lim * torch.tanh(ft / lim) / (ft + 1e-12)
         q1 = q + (0.5 * dt) * ((self.q2w @ q).reshape(4, 3) @ vw1[3:])
-        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1).detach(),
+        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1),
                     d=d_h)
 
     def rollout(self, hand_points: torch.Tensor, row: dict, pos0, quat0, vel0=None, angvel0=None,
@@ -1702,10 +1919,125 @@ class QuasiSim(torch.nn.Module):
         return dict(pos=torch.stack(pos), quat=torch.stack(quat), min_sdf=min_sdf, state=state)
 
 
+def object_loss(pos: torch.Tensor, quat: torch.Tensor, ref_pos: torch.Tensor, ref_quat: torch.Tensor) -> torch.Tensor:
+    """Seed eq. 2: mean over frames of (1 - |q . q_ref|) + ||t - t_ref|| (|.| makes q and -q equal)."""
+    ref_pos, ref_quat = ref_pos.to(pos.dtype), ref_quat.to(quat.dtype)
+    return ((1 - (quat * ref_quat).sum(-1).abs()) + (pos - ref_pos).norm(dim=-1)).mean()
+
+
+def identify_S(sim: QuasiSim, rollout, ref_pos: torch.Tensor, ref_quat: torch.Tensor, iters: int = 100,
+               lr: float = 5e-4, patience: int = 20, tol: float = 1e-4) -> dict:
+    """Fit S (controls fixed) so that rollout() -> dict(pos, quat) tracks a reference trajectory (Adam on log S);
+    stops early when the loss has not improved by a relative `tol` for `patience` iterations."""
+    opt = torch.optim.Adam(sim.S_parameters(), lr=lr)
+    best, since, losses = float("inf"), 0, []
+    for _ in range(iters):
+        out = rollout()
+        loss = object_loss(out["pos"], out["quat"], ref_pos, ref_quat)
+        if not torch.isfinite(loss):
+            raise FloatingPointError("identify_S: loss is not finite (the simulation diverged)")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        since = 0 if losses[-1] < best * (1 - tol) else since + 1
+        best = min(best, losses[-1])
+        if since >= patience:
+            break
+    return dict(iters=len(losses), loss_first=losses[0], loss_last=losses[-1])
+
+
 # ==== TRANSFER STAGES ====
 
 
 # ==== PICTURES ====
+
+RENDER_MAX_FACES = 1500  # faces drawn per object mesh (a random subset of bigger meshes keeps matplotlib fast)
+SKELETON_COLORS = ("tab:red", "tab:orange", "tab:green", "tab:blue", "tab:purple")  # thumb .. little
+
+
+def _draw_scene(ax, title, keypoints, points, obj_world, faces, lims):
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    ax.cla()
+    ax.set_title(title, fontsize=9)
+    if obj_world is not None:
+        ax.add_collection3d(Poly3DCollection(obj_world[faces], facecolor="tan", edgecolor="sienna", linewidth=0.1,
+                                             alpha=0.5))
+    if points is not None:
+        ax.scatter(*points.T, s=1, c="gray", alpha=0.4, depthshade=False)
+    if keypoints is not None:
+        for f, color in enumerate(SKELETON_COLORS):
+            chain = [0, *range(1 + 4 * f, 5 + 4 * f)]
+            ax.plot(*keypoints[chain].T, "-o", color=color, markersize=2, linewidth=1.5)
+    ax.set_xlim(lims[0])
+    ax.set_ylim(lims[1])
+    ax.set_zlim(lims[2])
+    ax.set_box_aspect(lims[:, 1] - lims[:, 0])
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+
+
+def render_demo(demo: Demo, out_path: str, robot_frames=None, fps: float | None = None) -> str:
+    """Draw a demo into an .mp4 (matplotlib 3D -> imageio-ffmpeg): hand skeleton, hand points and the object mesh;
+    with robot_frames, a second panel beside it: an array (T, N, 3) of robot points (keypoints or surface samples)
+    or a dict with "points" (T, N, 3) and optionally the robot run's "object_pos" (T, 3) / "object_quat" (T, 4)."""
+    # matplotlib and imageio load only when a picture is drawn (they cost every other run a second of import)
+    import imageio.v2 as imageio
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T = demo.num_frames
+    robot = robot_frames if robot_frames is None or isinstance(robot_frames, dict) else {"points": robot_frames}
+    if robot is not None:
+        robot = {k: np.asarray(v, dtype=np.float64) for k, v in robot.items()}
+        if robot["points"].ndim != 3 or robot["points"].shape[0] != T or robot["points"].shape[2] != 3:
+            raise InputError(f"render_demo: robot points: expected ({T}, N, 3), got {robot['points'].shape}")
+    faces, obj = None, None
+    if demo.has_object:
+        rng = np.random.default_rng(0)
+        faces = demo.object_faces
+        if len(faces) > RENDER_MAX_FACES:
+            faces = faces[rng.choice(len(faces), RENDER_MAX_FACES, replace=False)]
+
+        def posed(pos, quat):
+            return np.einsum("tij,vj->tvi", quat_to_mat_np(quat), demo.object_vertices) + pos[:, None]
+
+        obj = posed(demo.object_pos, demo.object_quat)
+        if robot is not None and "object_pos" in robot:
+            robot["object"] = posed(robot["object_pos"], robot["object_quat"])
+    clouds = [demo.hand_keypoints.reshape(-1, 3)]
+    for extra in (demo.hand_points, obj, None if robot is None else robot["points"],
+                  None if robot is None else robot.get("object")):
+        if extra is not None:
+            clouds.append(extra.reshape(-1, 3))
+    allp = np.concatenate(clouds)
+    lo, hi = np.percentile(allp, 0.5, axis=0), np.percentile(allp, 99.5, axis=0)
+    centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 0.05) * 1.1
+    lims = np.stack([centre - half, centre + half], 1)
+    if demo.has_object:
+        lims[2, 0] = min(lims[2, 0], -0.01)  # keep the support plane z = 0 in view
+    ncols = 1 if robot is None else 2
+    fig = plt.figure(figsize=(4.8 * ncols, 4.8), dpi=100)
+    axes = [fig.add_subplot(1, ncols, i + 1, projection="3d") for i in range(ncols)]
+    os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
+    tmp = f"{out_path}.tmp{os.getpid()}.mp4"
+    with imageio.get_writer(tmp, fps=fps or demo.fps, codec="libx264", macro_block_size=16) as writer:
+        for t in tqdm.trange(T, desc="render", leave=False):
+            _draw_scene(axes[0], f"demo frame {t}/{T}", demo.hand_keypoints[t],
+                        None if demo.hand_points is None else demo.hand_points[t],
+                        None if obj is None else obj[t], faces, lims)
+            if robot is not None:
+                robot_obj = robot["object"][t] if "object" in robot else (None if obj is None else obj[t])
+                _draw_scene(axes[1], "robot", None, robot["points"][t], robot_obj, faces, lims)
+            fig.canvas.draw()
+            writer.append_data(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+    plt.close(fig)
+    os.replace(tmp, out_path)
+    return out_path
 
 
 # ==== MAIN ====
@@ -1718,10 +2050,10 @@ def main(args: Args) -> dict:
         demo = load_demo(args.demo, args.frames, mano_dir=args.mano_dir)
         if args.export_demo:
             save_demo(demo, args.export_demo)
-            return _final_line({"exported": args.export_demo, "frames": demo.num_frames, "source": demo.source})
+            return _print_json_line({"exported": args.export_demo, "frames": demo.num_frames, "source": demo.source})
         if args.render_demo:
             render_demo(demo, args.render_demo)
-            return _final_line({"rendered": args.render_demo, "frames": demo.num_frames, "source": demo.source})
+            return _print_json_line({"rendered": args.render_demo, "frames": demo.num_frames, "source": demo.source})
         transfer = globals().get("run_transfer")  # H-sim's transfer path (stages 1-2), once it exists
         if transfer is None:
             raise NotImplementedError("transfer stages not built yet")

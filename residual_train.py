@@ -342,7 +342,7 @@ def _geom_urdf(m: mujoco.MjModel, g: int, shift: np.ndarray, mesh_dir: str, tag:
     """URDF <collision> elements for one MuJoCo geom (a capsule becomes a cylinder plus two spheres)."""
     t = np.linalg.inv(shift) @ _tf(m.geom_pos[g], m.geom_quat[g])
     s = m.geom_size[g]
-    typ = m.geom_type[g]
+    typ = mujoco.mjtGeom(int(m.geom_type[g]))
     G = mujoco.mjtGeom
     out = []
 
@@ -823,6 +823,8 @@ class ResidualConfig:
     """PointNet per-point MLP widths (seed 128, 256, 512, 1024)"""
     head_hidden: tuple[int, ...] = (64, 32)
     """prediction MLP widths after the max-pool (seed 512, 256, 128)"""
+    sampling: str = "fps"
+    """region sampling: fps (farthest point sampling, seed) | knn (the points nearest the region's centre)"""
 
 
 def _mlp(sizes, last_zero=False) -> torch.nn.Sequential:
@@ -852,11 +854,19 @@ class PointNet(torch.nn.Module):
 
 
 @torch.no_grad()
-def farthest_point_sample(points: torch.Tensor, centre: torch.Tensor, radius: float, k: int):
+def sample_region(points: torch.Tensor, centre: torch.Tensor, radius: float, k: int, method: str = "fps"):
     """Per region c: up to k of `points` (N, 3) within `radius` of centre[c] (C, 3), by farthest point sampling
-    started at the point nearest the centre. Returns indices (C, k) and a validity mask (C, k)."""
+    started at the point nearest the centre (fps) or the k nearest (knn). Returns indices (C, k), validity (C, k)."""
     d_c = torch.cdist(centre, points)  # (C, N)
     inside = d_c <= radius
+    if method == "knn" or k >= points.shape[0]:
+        kk = min(k, points.shape[0])
+        dist, idx = d_c.topk(kk, dim=1, largest=False)
+        valid = dist <= radius
+        if kk < k:
+            idx = torch.cat([idx, idx[:, :1].expand(-1, k - kk)], 1)
+            valid = torch.cat([valid, torch.zeros(len(idx), k - kk, dtype=torch.bool)], 1)
+        return idx, valid
     C = len(centre)
     idx = torch.zeros(C, k, dtype=torch.long)
     valid = torch.zeros(C, k, dtype=torch.bool)
@@ -891,7 +901,7 @@ class ResidualPhysics(torch.nn.Module):
     def forward(self, qs, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor) -> torch.Tensor:
         """World wrench (6,) = force, torque about the centre of mass, for the state and hand points (P, 3)."""
         cfg, dt = self.cfg, hand.dtype
-        x, q, v, w = state["x"], state["q"], state["v"], state["w"]
+        x, q, v, w = state["x"], state["q"], state["vw"][:3], state["vw"][3:]
         R = qt.quat_to_mat(q)
         rh = (hand - x) @ R
         vh = (hand_vel - v - torch.cross(w.expand_as(hand), hand - x, dim=-1)) @ R
@@ -907,8 +917,8 @@ class ResidualPhysics(torch.nn.Module):
         if len(near):
             near = near[torch.argsort(d.detach()[near])[:cfg.max_contacts]]
             pc = rh[near]
-            ih, mh = farthest_point_sample(rh.detach(), pc.detach(), cfg.local_radius, cfg.local_points)
-            io, mo = farthest_point_sample(ro.detach(), pc.detach(), cfg.local_radius, cfg.local_points)
+            ih, mh = sample_region(rh.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
+            io, mo = sample_region(ro.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
             types = torch.cat([torch.zeros_like(ih), torch.ones_like(io)], 1)
             pos = torch.cat([rh[ih], ro[io]], 1)
             vel = torch.cat([vh[ih], vo[io]], 1)
@@ -927,11 +937,11 @@ class ResidualPhysics(torch.nn.Module):
             o_in = dist_o <= cfg.global_radius
         else:
             o_in = torch.zeros(len(ro), dtype=torch.bool)
-        gh_idx, gh_ok = farthest_point_sample(rh.detach()[g_hand], centre, np.inf, cfg.global_points) \
+        gh_idx, gh_ok = sample_region(rh.detach()[g_hand], centre, np.inf, cfg.global_points, cfg.sampling) \
             if len(g_hand) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
         gh_idx = g_hand[gh_idx] if len(g_hand) else gh_idx
         o_sel = torch.nonzero(o_in).squeeze(1)
-        go_idx, go_ok = farthest_point_sample(ro.detach()[o_sel], centre, np.inf, cfg.global_points) \
+        go_idx, go_ok = sample_region(ro.detach()[o_sel], centre, np.inf, cfg.global_points, cfg.sampling) \
             if len(o_sel) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
         go_idx = o_sel[go_idx] if len(o_sel) else go_idx
         types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], 1)
@@ -958,12 +968,17 @@ class CorrectedSim(torch.nn.Module):
         self.fps = qs.fps
 
     def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
-                use_residual: bool = True) -> dict:
+                use_residual: bool = True, share: int | None = None) -> dict:
+        """share: the point count the contact stiffness is shared over when hand_points is a culled subset."""
         qs = self.qs
         row = self.row if row is None else row
         T, P = hand_points.shape[:2]
         hand_points = hand_points.to(qs.sdf_table.dtype)
-        params = qs._point_params(row, P)
+        # QuasiSim.rollout's loop, with the residual wrench recomputed from the state at each frame (QuasiSim takes
+        # only a precomputed per-frame wrench)
+        params = qs._point_params(row, P, share or max(P, 1))
+        S = qs.S()
+        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
         state = qs.init_state(pos0, quat0, vel0, angvel0, P)
         poses, wrenches = [qs.pose(state)], []
         for t in range(T - 1):
@@ -975,7 +990,7 @@ class CorrectedSim(torch.nn.Module):
             wrenches.append(wr)
             for k in range(qs.substeps):
                 hk = h1 if k == qs.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / qs.substeps)
-                state = qs.step(state, hk, hv, params, wr)
+                state = qs.step(state, hk, hv, params, S, wr)
             poses.append(qs.pose(state))
         pos, quat = zip(*poses, strict=True)
         return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state,
@@ -1074,6 +1089,15 @@ def _quat_err(q, ref):
     return 4 * (1 - dot**2), torch.rad2deg(2 * torch.arccos(dot.detach()))
 
 
+@torch.no_grad()
+def near_points(st: Stage3, pts: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor, margin: float = 0.02):
+    """Indices of the hand points (of (T, P, 3)) that come within the global contact radius + margin of the object
+    along its trajectory (T, 3), (T, 4): the only ones that can matter to contact or to the residual networks."""
+    d, _ = st.qs.sdf_lookup(st.qs.object_frame(pts, pos, quat).reshape(-1, 3))
+    near = d.reshape(pts.shape[:2]).amin(0) < st.corrected.residual.cfg.global_radius + margin
+    return torch.nonzero(near).squeeze(1)
+
+
 def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_residual=True):
     """Roll the corrected quasi simulator through a buffer window (recorded hand motion, initial object state) and
     compare the object's trajectory. Returns (loss, translation error cm (L+1,), rotation error deg (L+1,), wrench)."""
@@ -1083,7 +1107,9 @@ def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_r
     pos, quat, vel, angvel = w[:, nq:nq + 3], w[:, nq + 3:nq + 7], w[:, nq + 7:nq + 10], w[:, nq + 10:nq + 13]
     with torch.no_grad():
         pts = st.fk.transform_points(q, st.point_body, st.point_local)
-    out = st.corrected.rollout(pts, st.row, pos[0], quat[0], vel[0], angvel[0], use_residual=use_residual)
+        keep = near_points(st, pts, pos, quat)
+    out = st.corrected.rollout(pts[:, keep], st.row, pos[0], quat[0], vel[0], angvel[0], use_residual=use_residual,
+                               share=pts.shape[1])
     dp = (out["pos"] - pos).norm(dim=-1)
     rot_l, rot_deg = _quat_err(out["quat"], quat)
     loss = ((dp / 0.01) ** 2).mean() + (rot_l / np.deg2rad(5.0) ** 2).mean()
@@ -1150,12 +1176,14 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
     for k in range(steps):
         q = qt.project_qpos(st.hand, q_plan)
         pts = st.fk.transform_points(q, st.point_body, st.point_local)
-        out = st.corrected.rollout(pts, st.row, ref_pos[0], ref_quat[0])
+        if k == 0:  # near the reference object path, with room for the object to stray
+            keep = near_points(st, pts.detach(), ref_pos, ref_quat, margin=0.05)
+        out = st.corrected.rollout(pts[:, keep], st.row, ref_pos[0], ref_quat[0], share=pts.shape[1])
         rot_l, rot_deg = _quat_err(out["quat"], ref_quat)
         obj = ((out["pos"] - ref_pos).norm(dim=-1) / 0.01) ** 2 + rot_l / np.deg2rad(5.0) ** 2
         kp = st.fk.site_positions(q, st.hand.keypoint_sites)
         hand = (((kp - kp0).norm(dim=-1) / 0.01) ** 2).mean(-1)
-        pen = (st.qs.penetration(pts, out["pos"], out["quat"]) / 0.001).square().mean(-1)
+        pen = (st.qs.penetration(pts[:, keep], out["pos"], out["quat"]) / 0.001).square().sum(-1) / pts.shape[1]
         loss = obj.mean() + args.w_hand * hand.mean() + args.w_penetration * pen.mean()
         opt.zero_grad()
         loss.backward()
@@ -1168,3 +1196,291 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
     return {"first": losses[0], "last": losses[-1], "rot_err_deg": float(rot_deg.mean()),
             "trans_err_cm": float(100 * (out["pos"] - ref_pos).norm(dim=-1).mean()),
             "object_pos": out["pos"].detach(), "object_quat": out["quat"].detach()}
+
+
+def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stage3:
+    """Quasi simulator of transfer.pt (its S, its last curriculum row) on the target scene's table, residual
+    networks and control transformation, and the planned hand trajectory's start (transfer.pt's robot_qpos)."""
+    targs = transfer.get("args", {}) or {}
+    table_top = float(sim.model.geom("table").size[2] + sim.model.geom("table").pos[2]) if sim.has_object else None
+    row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
+    qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
+                     table_z=table_top, table_row=row, sdf_spacing=float(targs.get("sdf_spacing", 0.004)))
+    qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
+    cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
+    residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
+    actuated = qt.hand_actuated_joints(hand)
+    control = ControlTransform(args.control, sim.nq_hand, actuated, ctrl_scale_of(sim.model)).double()
+    corrected = CorrectedSim(qs, residual, control, row)
+    body = torch.as_tensor(transfer["hand_point_body"], dtype=torch.long)
+    local = torch.as_tensor(transfer["hand_point_local"], dtype=torch.float64)
+    g = torch.Generator().manual_seed(args.seed)
+    subset = torch.randperm(len(body), generator=g)[:args.control.hand_points]
+    return Stage3(hand=hand, demo=demo, sim=sim, qs=qs, fk=qt.TorchFK(hand), point_body=body, point_local=local,
+                  ct_subset=subset, row=corrected.row, corrected=corrected,
+                  q_init=torch.as_tensor(transfer["robot_qpos"], dtype=torch.float64))
+
+
+def exploration(ctrl: np.ndarray, n: int, std: float, scale: np.ndarray, rng) -> np.ndarray:
+    """n copies of ctrl[1:] (T-1, nu): the first clean, the others with smoothed Gaussian noise."""
+    base = np.asarray(ctrl[1:], np.float64)
+    noise = rng.normal(size=(n, *base.shape)) * std * scale
+    kernel = np.ones(3) / 3
+    noise = np.apply_along_axis(lambda x: np.convolve(x, kernel, mode="same"), 1, noise)
+    noise[0] = 0
+    return base[None] + noise
+
+
+def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stride: int = 5) -> dict:
+    """Held-out `length`-frame transitions: final object translation / rotation error of the analytic quasi
+    simulator alone and with the residual networks, and the seed's Fig. 7 shares of the predicted motion that come
+    from the residual (rotation angle, translation, mean vertex displacement)."""
+    rows = []
+    verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
+    with torch.no_grad():
+        for s in states:
+            for t0 in range(0, len(s) - length, stride):
+                _, ta, ra, oa = world_model_loss(st, s, t0, length, use_residual=False)
+                _, tr, rr, orr = world_model_loss(st, s, t0, length, use_residual=True)
+                R0 = qt.quat_to_mat(orr["quat"][0])
+                Ra, Rt = qt.quat_to_mat(oa["quat"][-1]) @ R0.T, qt.quat_to_mat(orr["quat"][-1]) @ R0.T
+                p0 = orr["pos"][0]
+                ta_, tt_ = oa["pos"][-1] - p0, orr["pos"][-1] - p0
+                R_res = Rt @ Ra.T
+                t_res = tt_ - R_res @ ta_
+
+                def angle(R):
+                    return float(torch.rad2deg(torch.arccos(((torch.trace(R) - 1) / 2).clamp(-1, 1))))
+
+                v_init = verts @ R0.T + p0
+                v_a = verts @ (Ra @ R0).T + oa["pos"][-1]
+                v_t = verts @ (Rt @ R0).T + orr["pos"][-1]
+                p_tot = float((v_t - v_init).norm(dim=-1).mean())
+                p_res = float((v_t - v_a).norm(dim=-1).mean())
+                rows.append(dict(trans_analytic_cm=float(ta[-1]), trans_residual_cm=float(tr[-1]),
+                                 rot_analytic_deg=float(ra[-1]), rot_residual_deg=float(rr[-1]),
+                                 share_rot=angle(R_res) / max(angle(Rt), 1e-9),
+                                 share_trans=float(t_res.norm() / tt_.norm().clamp(min=1e-12)),
+                                 share_points=p_res / max(p_tot, 1e-12)))
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
+    if rows:
+        for kind in ("trans", "rot"):
+            a, r = mean[f"{kind}_analytic_{'cm' if kind == 'trans' else 'deg'}"], \
+                mean[f"{kind}_residual_{'cm' if kind == 'trans' else 'deg'}"]
+            mean[f"{kind}_error_cut"] = 1 - r / a if a > 0 else 0.0
+    return {"mean": mean, "transitions": rows}
+
+
+def plot_fig7(wm: dict, path: str) -> None:
+    """Seed Fig. 7: per held-out transition, the share of the predicted motion that the residual contributes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = wm["transitions"]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    x = np.arange(len(rows))
+    for k, (key, label) in enumerate((("share_rot", "rotation angle"), ("share_trans", "translation"),
+                                      ("share_points", "per-vertex displacement"))):
+        ax[0].bar(x + (k - 1) * 0.27, [r[key] for r in rows], 0.27, label=label)
+    ax[0].set(xlabel="held-out 10-frame transition", ylabel="residual / total", title="share from the residual")
+    ax[0].legend(fontsize=8)
+    m = wm["mean"]
+    ax[1].bar([0, 1], [m["trans_analytic_cm"], m["trans_residual_cm"]], color=["C7", "C3"])
+    ax2 = ax[1].twinx()
+    ax2.bar([3, 4], [m["rot_analytic_deg"], m["rot_residual_deg"]], color=["C7", "C3"])
+    ax[1].set_xticks([0, 1, 3, 4], ["trans\nanalytic", "trans\n+residual", "rot\nanalytic", "rot\n+residual"])
+    ax[1].set_ylabel("final translation error [cm]")
+    ax2.set_ylabel("final rotation error [deg]")
+    ax[1].set_title("world-model error, held-out transitions")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
+    """The seed A.3 loop. Returns refined PD targets (T, nu), planned q, timing split and training log."""
+    rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)
+    sim, corrected = st.sim, st.corrected
+    scale = ctrl_scale_of(sim.model)
+    buf = ReplayBuffer(args.buffer_size)
+    groups = [{"params": list(corrected.residual.parameters()), "lr": args.lr}]
+    if args.lr_S > 0:
+        groups.append({"params": st.qs.S_parameters(), "lr": args.lr_S})
+    opt_res = torch.optim.RAdam(groups)
+    opt_ct = torch.optim.RAdam(corrected.control.parameters(), lr=args.ct_lr)
+    q_plan = torch.nn.Parameter(st.q_init.clone())
+    opt_q = torch.optim.Adam([q_plan], lr=args.ctrl_lr)
+    timing = dict(collect_s=0.0, fit_residual_s=0.0, fit_control_s=0.0, optimise_controls_s=0.0)
+    history = []
+    obj_pos = torch.as_tensor(st.demo.object_pos, dtype=torch.float64)
+    obj_quat = torch.as_tensor(st.demo.object_quat, dtype=torch.float64)
+    for it in range(args.iterations):
+        with torch.no_grad():
+            ctrl = target_ctrl(st, qt.project_qpos(st.hand, q_plan), obj_pos, obj_quat).numpy()
+        t = time.perf_counter()
+        ctrls = exploration(ctrl, args.rollouts_per_iter, args.explore_std, scale, rng)
+        buf.add(collect(sim, ctrls, args.threads), ctrls)
+        timing["collect_s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps)
+        timing["fit_residual_s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
+        timing["fit_control_s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        opt = optimise_controls(st, q_plan, opt_q, args.ctrl_steps, args, writer, it * args.ctrl_steps) \
+            if args.ctrl_steps > 0 else {}
+        if opt:
+            obj_pos, obj_quat = opt.pop("object_pos"), opt.pop("object_quat")
+        timing["optimise_controls_s"] += time.perf_counter() - t
+        row = dict(iteration=it, buffer=len(buf), world_model=fit, control=fitc, controls=opt)
+        history.append(row)
+        writer.add_scalar("loop/buffer", len(buf), it)
+        log(json.dumps(row))
+    with torch.no_grad():
+        q_final = qt.project_qpos(st.hand, q_plan)
+        ctrl = target_ctrl(st, q_final, obj_pos, obj_quat).numpy()
+    return dict(ctrl=ctrl, q_plan=q_final.numpy(), timing=timing, history=history, buffer=buf)
+
+
+# ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
+
+
+def _atomic_save(obj, path: str) -> None:
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_transfer(path: str) -> dict:
+    if not os.path.isfile(path):
+        raise qt.InputError(f"--transfer: {path} not found")
+    try:
+        tr = torch.load(path, weights_only=True)
+    except Exception as e:  # a torn or foreign file
+        raise qt.InputError(f"--transfer: {path} is not a readable checkpoint ({e})") from e
+    if not isinstance(tr, dict) or tr.get("kind") != "transfer":
+        kind = tr.get("kind") if isinstance(tr, dict) else type(tr).__name__
+        raise qt.InputError(f"--transfer: {path} is not a transfer.pt (kind={kind!r})")
+    missing = [k for k in ("demo", "hand", "hand_params", "robot_qpos", "ctrl", "S", "hand_point_body",
+                           "hand_point_local") if k not in tr]
+    if missing:
+        raise qt.InputError(f"--transfer: {path} lacks keys {missing}")
+    return tr
+
+
+def demo_of(transfer: dict, path: str):
+    """The demo window stored in transfer.pt as a Demo."""
+    d = transfer["demo"]
+
+    def arr(k, dt):
+        return None if d.get(k) is None else np.asarray(d[k], dt)
+
+    return qt.Demo(fps=float(transfer.get("fps", d.get("fps"))), hand_keypoints=arr("hand_keypoints", np.float32),
+                   hand_points=arr("hand_points", np.float32), object_pos=arr("object_pos", np.float32),
+                   object_quat=arr("object_quat", np.float32), object_vertices=arr("object_vertices", np.float32),
+                   object_faces=arr("object_faces", np.int32), source=str(d.get("source", "transfer.pt")),
+                   path=str(transfer.get("demo_path", path)))
+
+
+def load_corrected_sim(residual_path: str) -> CorrectedSim:
+    """The corrected quasi simulator of a residual.pt: QuasiSim with the identified S on the target scene's table,
+    the residual networks and the control transformation (CorrectedSim.control), ready for rollout()."""
+    ck = torch.load(residual_path, weights_only=True)
+    if ck.get("kind") != "residual":
+        raise qt.InputError(f"{residual_path} is not a residual.pt")
+    qc = ck["quasi"]
+    qs = qt.QuasiSim(qc["vertices"].numpy(), qc["faces"].numpy(), qc["fps"], substeps=qc["substeps"],
+                     table_z=qc["table_z"], table_row=qc["row"], sdf_spacing=qc["sdf_spacing"])
+    qs.set_S(ck["S"])
+    net = ck["networks"]
+    residual = ResidualPhysics(ResidualConfig(**net["config"]), net["force_scale"]).double()
+    residual.load_state_dict(net["state_dict"])
+    ctc = ck["control_transform"]
+    control = ControlTransform(ControlConfig(**ctc["config"]), ctc["nq"], ctc["actuated"].numpy(),
+                               ctc["ctrl_scale"].numpy()).double()
+    control.load_state_dict(ctc["state_dict"])
+    return CorrectedSim(qs, residual, control, qc["row"])
+
+
+# ==== MAIN ====
+
+
+def main(args: Args) -> dict:
+    t_start = time.perf_counter()
+    torch.set_num_threads(1)  # the loop is many small ops: extra torch threads only contend (measured ~10x)
+    if args.sim not in SIMS:
+        raise qt.InputError(f"--sim must be one of {SIMS}, got {args.sim!r}")
+    transfer = load_transfer(args.transfer)
+    demo = demo_of(transfer, args.transfer)
+    if not demo.has_object:
+        raise qt.InputError(f"--transfer: {args.transfer} tracks a clip without an object; stage 3 needs one")
+    hand = qt.load_hand(transfer["hand"], **(transfer.get("hand_params") or {}))
+    run = args.run_name or f"residual_train__{args.exp_name}__{args.seed}__{int(time.time())}"
+    out_dir = os.path.join("runs", run)
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, "args.json"), "w") as f:
+        json.dump(asdict(args), f, indent=2, sort_keys=True)
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(out_dir)
+    mass = args.object_mass or float(torch.as_tensor(transfer["S"]["mass"]))
+    sim = build_target_sim(hand, demo, args.sim, q0=np.asarray(transfer["robot_qpos"][0]),
+                           max_timestep=args.max_timestep, object_collision=args.object_collision,
+                           coacd_threshold=args.coacd_threshold, object_friction=args.object_friction,
+                           object_mass=mass)
+    ctrl0 = np.asarray(transfer["ctrl"], np.float64)
+    t = time.perf_counter()
+    before = replay_metrics(sim, demo, hand, ctrl0)
+    replay_s = time.perf_counter() - t
+    print(json.dumps({"before": before}), flush=True)
+    st = build_stage3(transfer, hand, demo, sim, args)
+    t = time.perf_counter()
+    res = run_stage3(st, args, writer)
+    stage3_s = time.perf_counter() - t
+    after = replay_metrics(sim, demo, hand, res["ctrl"])
+    rng = np.random.default_rng(args.seed + 1)
+    held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, ctrl_scale_of(sim.model), rng),
+                   args.threads)
+    wm = evaluate_world_model(st, list(held), args.eval_length)
+    plot_fig7(wm, os.path.join(out_dir, "fig7_residual_share.png"))
+    for k, v in after.items():
+        writer.add_scalar(f"replay_after/{k}", v, 0)
+        if k in before:
+            writer.add_scalar(f"replay_before/{k}", before[k], 0)
+    S = {k: v.detach().clone() for k, v in st.qs.S().items()}
+    table_z = st.qs.table_z
+    ck = dict(kind="residual", version=1, args=asdict(args), transfer=args.transfer, sim=args.sim,
+              networks=dict(state_dict=st.corrected.residual.state_dict(), config=asdict(st.corrected.residual.cfg),
+                            force_scale=st.corrected.residual.force_scale),
+              control_transform=dict(state_dict=st.corrected.control.state_dict(), config=asdict(args.control),
+                                     nq=sim.nq_hand, actuated=torch.as_tensor(qt.hand_actuated_joints(hand)),
+                                     ctrl_scale=torch.as_tensor(ctrl_scale_of(sim.model))),
+              ctrl=torch.as_tensor(res["ctrl"]), q_plan=torch.as_tensor(res["q_plan"]), S=S,
+              quasi=dict(vertices=torch.as_tensor(demo.object_vertices), faces=torch.as_tensor(demo.object_faces),
+                         fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
+                         sdf_spacing=float(st.qs.sdf["spacing"])),
+              log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"]))
+    _atomic_save(ck, os.path.join(out_dir, "residual.pt"))
+    result = dict(after, before=before, world_model=wm["mean"],
+                  timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s),
+                  wall_s=time.perf_counter() - t_start, run=out_dir)
+    writer.close()
+    with open(os.path.join(out_dir, "result.json"), "w") as f:
+        json.dump(result, f, sort_keys=True)
+    print(json.dumps(result, sort_keys=True))
+    return result
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Args))
+    except qt.InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except SimDiverged as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)

@@ -192,3 +192,94 @@ def test_project_qpos_respects_shadow_coupling():
     assert ctrl.shape == (200, 26)
     ff0, ff1 = hand.joint_names.index("robot0:FFJ0"), hand.joint_names.index("robot0:FFJ1")
     assert ff0 not in qt.hand_actuated_joints(hand).tolist() and ff1 in qt.hand_actuated_joints(hand).tolist()
+
+
+def test_human_hand_joint_limits_are_radians():
+    hand = qt.load_hand("human")
+    for name, (lo, hi) in qt.HUMAN_LIMITS.items():
+        np.testing.assert_allclose(hand.joint_range[hand.joint_names.index(name)], [lo, hi])
+    assert np.isinf(hand.joint_range[:6]).all()
+
+
+def test_human_hand_scales_to_params():
+    """The 21 sites of a hand built from (palm, bones) reproduce exactly those palm points and bone lengths."""
+    rng = np.random.default_rng(7)
+    palm = np.array(qt.HUMAN_PALM) * 1.1 + rng.normal(0, 0.002, (5, 3))
+    palm[2] = [np.linalg.norm(palm[2]), 0, 0]  # the palm frame puts the middle MCP on +x
+    bones = np.array(qt.HUMAN_BONES) * rng.uniform(0.8, 1.2, 15)
+    hand = qt.load_hand("human", palm=palm, bones=bones)
+    fk = qt.TorchFK(hand)
+    q = torch.as_tensor(random_q(hand, 5, seed=8))
+    kp = fk.site_positions(q, qt.HUMAN_KEYPOINT_SITES).numpy()
+    params = qt.human_hand_params(kp)
+    np.testing.assert_allclose(params["bones"], hand.params["bones"], atol=1e-9)
+    np.testing.assert_allclose(hand.params["bones"], bones, atol=1e-6)
+    q0 = torch.zeros(hand.joint_range.shape[0], dtype=torch.float64)
+    rest = fk.site_positions(q0, qt.HUMAN_KEYPOINT_SITES).numpy()
+    np.testing.assert_allclose(rest[[1, 5, 9, 13, 17]], hand.params["palm"], atol=1e-9)
+    np.testing.assert_allclose(rest[[1, 5, 9, 13, 17]], palm, atol=1e-6)
+
+
+def smooth_human_clip(hand, frames, seed):
+    """Keypoints of a smooth motion of `hand` between random poses within 80 % of its joint ranges."""
+    rng = np.random.default_rng(seed)
+    lo, hi = hand.joint_range[6:, 0], hand.joint_range[6:, 1]
+    mid, half = 0.5 * (lo + hi), 0.4 * (hi - lo)
+    a, b = mid + half * rng.uniform(-1, 1, len(lo)), mid + half * rng.uniform(-1, 1, len(lo))
+    s = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, frames))[:, None]
+    q = np.zeros((frames, len(hand.joint_names)))
+    q[:, 6:] = a + s * (b - a)
+    q[:, :3] = [0.3, -0.1, 0.2] + s * [0.05, 0.02, -0.03]
+    q[:, 3:6] = [0.4, -0.3, 2.0] + s * [0.3, 0.2, -0.4]
+    kp = qt.TorchFK(hand).site_positions(torch.as_tensor(q), qt.HUMAN_KEYPOINT_SITES).numpy()
+    return q, kp
+
+
+def test_fit_human_hand_recovers_known_pose():
+    truth = qt.load_hand("human", palm=np.array(qt.HUMAN_PALM) * 0.93, bones=np.array(qt.HUMAN_BONES) * 0.95)
+    q_true, kp = smooth_human_clip(truth, 12, seed=9)
+    hand, q, info = qt.fit_human_hand(kp, iters=250)
+    np.testing.assert_allclose(hand.params["bones"], truth.params["bones"], atol=1e-6)
+    assert q.shape == q_true.shape and info["frames"] == 12
+    assert info["keypoint_err_mean_mm"] < 0.5 and info["keypoint_err_max_mm"] < 2.0
+    assert info["joint_limit_violations"] == 0 and info["mirrored_frames_fraction"] == 0.0
+    assert np.abs(q[:, 6:] - q_true[:, 6:]).max() < 0.1  # finger joints, radians
+    assert np.abs(q[:, :3] - q_true[:, :3]).max() < 1e-3  # wrist position, metres
+
+
+def test_fit_human_hand_rejects_bad_keypoints():
+    with pytest.raises(qt.InputError, match="21, 3"):
+        qt.fit_human_hand(np.zeros((4, 20, 3)))
+    kp = np.zeros((4, 21, 3))
+    kp[1, 3, 0] = np.nan
+    with pytest.raises(qt.InputError, match="NaN"):
+        qt.fit_human_hand(kp)
+
+
+@pytest.mark.parametrize("name", ["shadow", "eyesight"])
+def test_retarget_respects_limits_and_tracks(name):
+    """Retarget a human clip that asks for more than the robot can do: every frame stays inside the joint ranges
+    and the coupling tendons (MuJoCo's own count), and the fingertips end up much closer than at the start."""
+    human = qt.load_hand("human")
+    lo, hi = human.joint_range[6:, 0].copy(), human.joint_range[6:, 1].copy()
+    _, kp = smooth_human_clip(human, 16, seed=10)
+    kp_rest = qt.TorchFK(human).site_positions(torch.zeros(len(human.joint_names), dtype=torch.float64),
+                                               qt.HUMAN_KEYPOINT_SITES).numpy()
+    assert lo.min() < 0 < hi.max()
+    hand = qt.load_hand(name)
+    q0, info0 = qt.retarget(hand, kp, iters=0)
+    q, info = qt.retarget(hand, kp, iters=200)
+    assert q.shape == (16, len(hand.joint_names))
+    assert info["joint_limit_violations"] == 0 and info["tendon_limit_violations"] == 0
+    assert qt.limit_violations(hand, q) == {"joint_limit_violations": 0, "tendon_limit_violations": 0}
+    assert info["fingertip_err_mean_mm"] < 0.5 * info0["fingertip_err_mean_mm"]
+    assert info["fingertip_err_mean_mm"] < 25.0
+    assert np.isfinite(info["jerk_tip_m_s3"]) and info["jerk_tip_m_s3"] >= 0
+    assert not np.allclose(kp_rest[4], kp[0, 4])
+
+
+def test_retarget_human_to_itself_is_exact():
+    human = qt.load_hand("human")
+    q_true, kp = smooth_human_clip(human, 10, seed=11)
+    q, info = qt.retarget(human, kp, iters=250, smooth=0.0)
+    assert info["fingertip_err_mean_mm"] < 1.0 and info["wrist_err_mean_mm"] < 1.0

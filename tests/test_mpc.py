@@ -58,7 +58,7 @@ def test_rollout_export_replays_exactly(hand, tmp_path):
     demo, ctrl = box_demo(), grasp_ctrl()
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
     ref = mt.Reference.from_demo(demo, hand)
-    traj = mt.run_rollout(sim, "open-loop", ctrl, ref, hand, mt.Args(transfer="x"))
+    traj = mt.run_rollout(sim, "open-loop", ctrl)
     assert traj.step_ctrl.shape == ((N - 1) * sim.steps_per_frame, sim.nu)
     assert traj.step_qpos.shape == ((N - 1) * sim.steps_per_frame + 1, sim.model.nq)
     assert traj.penetration_mm.max() >= 0 and len(traj.object_pos) == N
@@ -81,7 +81,7 @@ def test_own_stepping_equals_step_frame(hand, tmp_path):
     """run_rollout steps MuJoCo itself (to record every physics step); it must do exactly what step_frame does."""
     demo, ctrl = box_demo(), grasp_ctrl()
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
-    traj = mt.run_rollout(sim, "open-loop", ctrl, mt.Reference.from_demo(demo, hand), hand, mt.Args(transfer="x"))
+    traj = mt.run_rollout(sim, "open-loop", ctrl)
     sim.reset()
     for k in range(1, N):
         sim.step_frame(ctrl[k])
@@ -100,7 +100,7 @@ def test_sampling_planner_reads_but_never_writes_the_evaluated_state(hand, tmp_p
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     before = np.empty(mujoco.mj_stateSize(sim.model, spec))
     mujoco.mj_getState(sim.model, sim.data, before, spec)
-    u = planner(3, sim.data)
+    u = planner(3, sim)
     after = np.empty_like(before)
     mujoco.mj_getState(sim.model, sim.data, after, spec)
     np.testing.assert_array_equal(before, after)
@@ -120,7 +120,8 @@ def test_sampling_mpc_corrects_what_open_loop_cannot(hand, tmp_path):
                    w_nominal=0.0, w_smooth=0.0, noise_root_pos=0.01)
     err = {}
     for p in ("open-loop", "sampling"):
-        traj = mt.run_rollout(sim, p, ctrl, ref, hand, args)
+        planner = mt.SamplingPlanner(sim, ctrl, ref, hand, args) if p == "sampling" else None
+        traj = mt.run_rollout(sim, p, ctrl, planner)
         err[p] = np.linalg.norm(traj.keypoints[-1] - ref.keypoints[-1], axis=-1).mean()
     assert err["open-loop"] > 0.035
     assert err["sampling"] < 0.5 * err["open-loop"]
@@ -132,13 +133,51 @@ def test_quat_angle_deg():
     assert mt.quat_angle_deg(q, -q) == pytest.approx(0.0, abs=1e-5)
 
 
-def make_transfer(path, hand, demo, ctrl):
+def transfer_dict(hand, demo, ctrl):
     """A transfer.pt in the CONTRACT's layout from given controls (a stand-in for quasisim_transfer's stage 2)."""
     arrays = {k: torch.as_tensor(np.asarray(getattr(demo, k))) for k in
               ("hand_keypoints", "object_pos", "object_quat", "object_vertices", "object_faces")}
-    torch.save({"kind": "transfer", "version": 1, "args": {}, "demo_path": "test", "demo": arrays,
-                "hand": hand.name, "hand_params": {}, "fps": 30.0, "robot_qpos": torch.as_tensor(ctrl),
-                "ctrl": torch.as_tensor(ctrl)}, path)
+    body, local = qt.sample_surface_points(hand, 200)
+    return {"kind": "transfer", "version": 1, "args": {}, "demo_path": "test", "demo": arrays, "hand": hand.name,
+            "hand_params": {}, "fps": 30.0, "robot_qpos": torch.as_tensor(ctrl), "ctrl": torch.as_tensor(ctrl),
+            "S": {"mass": torch.tensor(0.2), "inertia_diag": torch.full((3,), 1e-4), "lin_damping": torch.tensor(1e-3),
+                  "ang_damping": torch.tensor(1e-5)},
+            "curriculum": qt.curriculum_rows("table4"), "hand_point_body": torch.as_tensor(body),
+            "hand_point_local": torch.as_tensor(local)}
+
+
+def make_transfer(path, hand, demo, ctrl):
+    torch.save(transfer_dict(hand, demo, ctrl), path)
+
+
+@pytest.mark.parametrize("model", ["base", "base-soften"])
+def test_gradient_mpc_moves_toward_the_reference(hand, tmp_path, model):
+    """Gradient MPC through the base quasi simulator, from the target's actual state: with the reference keypoints
+    2 cm to the side of a hand whose nominal plan holds still, the executed targets move the hand toward them, and
+    the planner never writes the evaluated simulation's state."""
+    n = 6
+    demo, ctrl = box_demo(n), np.tile(grasp_ctrl()[0], (n, 1))
+    sim = exported_sim(hand, demo, ctrl[0], tmp_path)
+    ref = mt.Reference.from_demo(demo, hand)
+    ref.keypoints = np.asarray(sim.keypoints())[None].repeat(n, 0) + [0.0, 0.02, 0.0]
+    args = mt.Args(transfer="x", planner="gradient", model=model, horizon=2, grad_steps=5, grad_lr=2e-3,
+                   w_object=0.0, w_nominal=0.0, w_smooth=0.0, mpc_points=64, soften_samples=2)
+    qm = mt.quasi_model(args, transfer_dict(hand, demo, ctrl), hand, demo, sim)
+    assert len(qm.point_body) == 64 and (qm.soften > 0) == (model == "base-soften")
+    planner = mt.GradientPlanner(qm, hand, ctrl, ref, args)
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    before = np.empty(mujoco.mj_stateSize(sim.model, spec))
+    mujoco.mj_getState(sim.model, sim.data, before, spec)
+    u = planner(0, sim)
+    after = np.empty_like(before)
+    mujoco.mj_getState(sim.model, sim.data, after, spec)
+    np.testing.assert_array_equal(before, after)
+    assert u.shape == (sim.nu,) and np.isfinite(u).all()
+    assert u[1] - ctrl[1, 1] > 0.005  # root_y target moved toward +y by most of Adam's 5 x 2e-3 steps
+    if model == "base":
+        traj = mt.run_rollout(sim, "gradient", ctrl, planner)
+        err = np.linalg.norm(traj.keypoints[-1] - ref.keypoints[-1], axis=-1).mean()
+        assert err < 0.5 * 0.02
 
 
 def test_cli_end_to_end(hand, tmp_path, monkeypatch):

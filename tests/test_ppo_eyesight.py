@@ -42,7 +42,7 @@ def test_hand_model_names_and_limits():
         m.site(s)
     assert [m.sensor(i).name for i in range(m.nsensor)] == ["touch_thumb", "touch_index", "touch_middle"]
     assert all(m.sensor_type[i] == mujoco.mjtSensor.mjSENS_TOUCH for i in range(m.nsensor))
-    assert m.ngeom >= 10 and (m.geom_contype > 0).all()  # collision geometry on the palm and every link
+    assert set(m.geom_bodyid) == set(range(1, m.nbody)) and (m.geom_contype > 0).all()  # collision on every link
     assert 0.2 < m.body_subtreemass[1] < 0.6  # a human-sized hand, in kg
 
 
@@ -105,37 +105,39 @@ def test_delta_controller_follows_eq_4_1_to_4_4():
     env.reset(seed=0)
     a = np.full((1, 12), 2.0)  # clipped to 1
     env.step(a)
-    expected = np.clip(0.1 * env.half, env.lo, env.hi)
+    u0 = pe.PREGRASP[pe.CONTROLLED]
+    expected = np.clip(u0 + 0.1 * env.half, env.lo, env.hi)
     expected[:2] = 0.0  # no lateral / forward-backward palm motion
     np.testing.assert_allclose(env.cmd[0], expected)
+    assert (expected[2:] > u0[2:]).all()
     env.step(-a)
-    np.testing.assert_allclose(env.cmd[0], np.clip(np.zeros(12), env.lo, env.hi), atol=1e-12)
+    np.testing.assert_allclose(env.cmd[0], u0, atol=1e-12)
     q = env.state[0, 1:1 + env.nq]
     assert abs(q[0]) < 2e-3 and abs(q[1]) < 2e-3  # the palm did not move sideways
     env.close()
 
 
 def test_scripted_grasp_lifts_block_and_rewards_follow():
-    """The task is physically solvable by contact alone: close thumb and fingers, then raise the palm."""
+    """The task is solvable by contact alone: from the pre-grasp pose close thumb and fingers, raise the palm."""
     env = pe.LiftVec(num_envs=1, nthread=1)
     env.reset(seed=0)
     z0 = env.state[0, 1 + 17]
-    r_first = None
+    rewards, heights = [], []
     for k in range(50):
         a = np.zeros((1, 12))
-        if k < 15:
-            a[0, 3:6] = [0.81, 0.56, 0.7]
-            a[0, [7, 8, 10, 11]] = [0.74, 0.74, 0.77, 0.77]
-        elif k > 20:
-            a[0, 2] = 0.5
+        if k < 10:
+            a[0, 3:6] = [0.55, 0.36, 0.44]
+            a[0, [7, 8, 10, 11]] = [0.33, 0.33, 0.56, 0.56]
+        elif k > 15:
+            a[0, 2] = 0.4
         _, r, _, trunc, info, _ = env.step(a)
-        r_first = r[0] if r_first is None else r_first
-    assert trunc[0]
-    z_end = info["distance"][0]
-    assert env.state[0, 1 + 17] == pytest.approx(z0)  # auto-reset put the block back
-    assert z_end < 0.05  # lifted most of the 8 cm toward the target
+        rewards.append(r[0])
+        heights.append(env.state[0, 1 + 17] if k < 49 else np.nan)
+    assert trunc[0] and not trunc[:0].any()
+    assert env.state[0, 1 + 17] == pytest.approx(z0)  # auto-reset put the block back on the floor
+    assert np.nanmax(heights) > z0 + 0.06  # lifted by contact and friction only
     assert info["r_lifted"][0] == 0.0 and info["r_contact"][0] == 1.0
-    assert r[0] > r_first
+    assert max(rewards[20:]) > rewards[0] + 0.5
     env.close()
 
 

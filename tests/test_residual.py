@@ -16,12 +16,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def hand():
-    """The EyeSight hand MJCF (primitive geoms) in the Hand shape the CONTRACT defines."""
-    xml = (ROOT / "assets" / "eyesight_hand.xml").read_text()
-    m = mujoco.MjModel.from_xml_string(xml)
-    joints = [m.joint(i).name for i in range(m.njnt)]
-    sites = [m.site(i).name for i in range(m.nsite) if m.site(i).name.startswith("kp_")]
-    return SimpleNamespace(name="eyesight", spec_xml=xml, joint_names=joints, keypoint_sites=sites, params={})
+    """The EyeSight hand (capsules and a box): small and quick to simulate."""
+    return rt.qt.load_hand("eyesight")
 
 
 @pytest.fixture(scope="module")
@@ -117,6 +113,21 @@ def test_stepping_is_deterministic_and_moves_the_object_by_contact(hand, demo, s
     # the palm pressing down on the box must disturb it (contact works) without blowing up
     assert np.isfinite(oa).all()
     assert np.abs(qa[-1, 2] - 0.16) > 0.03
+
+
+@pytest.mark.parametrize("sim", rt.SIMS)
+def test_fingertips_push_the_box(hand, demo, sim):
+    """The hand, fingers pointing at the box at its centre height, moves 10 cm forward: the box must be pushed
+    (finger capsules collide in both simulators, in PyBullet through the generated URDF)."""
+    q = np.zeros(len(hand.joint_names))
+    q[0], q[2] = -0.125, 0.05
+    s = rt.build_target_sim(hand, demo, sim, q0=q)
+    for k in range(25):
+        c = q.copy()
+        c[0] += 0.004 * (k + 1)
+        s.step_frame(c)
+    p, _ = s.object_pose()
+    assert p[0] - demo.object_pos[0, 0] > 0.02
 
 
 @pytest.mark.parametrize("sim", rt.SIMS)

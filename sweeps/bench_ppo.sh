@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# The thesis's final configuration (delta control, joint+control+box+force) trained for 3 M env steps on this
+# machine: (1) the fixed block, goal >= 90 % lift success; (2) randombox with the success curriculum, goal >= 70 %
+# (evaluated on the full randombox range). Both are 16-environment runs, so their peak memory is that of a 16-env
+# run. Success = deterministic policy, block within 8 mm of the target at the end of the episode, eval episodes
+# fresh. Then the learning curves (PNG) and a table.
+#   sweeps/bench_ppo.sh            (STEPS, SEED, PPO (the PPO flags) are environment variables)
+# Last line: one JSON object (fixed-block figures at the top, both runs nested), also in runs/bench_ppo/result.json.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ -f .venv/bin/activate ] && . .venv/bin/activate
+STEPS="${STEPS:-3000000}" SEED="${SEED:-1}"
+# PPO settings of the benchmark (the script's defaults are the thesis's; these differ only where said):
+PPO="${PPO:-__PPO__}"
+OBS=joint+control+box+force
+python ppo_eyesight.py --controller delta --obs $OBS --seed "$SEED" --total-timesteps "$STEPS" $PPO \
+  --eval-episodes 200 --run-name "bench_ppo/fixed__$SEED" --exp-name bench_fixed | tail -n 1
+python ppo_eyesight.py --controller delta --obs $OBS+randombox --curriculum success --seed "$SEED" \
+  --total-timesteps "$STEPS" $PPO --eval-episodes 200 --run-name "bench_ppo/randombox_success__$SEED" \
+  --exp-name bench_randombox_success | tail -n 1
+python sweeps/plot_thesis.py runs/bench_ppo --tags charts/success_rate charts/mean_reward curriculum/level \
+  >/dev/null
+SEED="$SEED" python - <<'PY'
+import json, os, pathlib
+
+seed = os.environ["SEED"]
+root = pathlib.Path("runs/bench_ppo")
+runs = {name: json.loads((root / f"{name}__{seed}" / "result.json").read_text())
+        for name in ("fixed", "randombox_success")}
+f = runs["fixed"]
+out = dict(success_rate=f["success_rate"], mean_return=f["mean_return"], sps=f["sps"], env_steps=f["env_steps"],
+           wall_s=f["wall_s"], peak_rss_mb=f["peak_rss_mb"],
+           goals=dict(fixed_ge_0_9=f["success_rate"] >= 0.9,
+                      randombox_success_ge_0_7=runs["randombox_success"]["success_rate"] >= 0.7),
+           runs=runs, curves=sorted(str(p) for p in root.glob("curves_*.png")))
+(root / "result.json").write_text(json.dumps(out, indent=1, sort_keys=True))
+print(json.dumps(out, sort_keys=True))
+PY

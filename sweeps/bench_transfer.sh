@@ -1,0 +1,80 @@
+#!/usr/bin/env bash
+# Benchmark suite of the transfer pipeline (issue 6): the real recordings with an object (60-frame windows) plus
+# synthetic clips, for the Shadow and EyeSight hands, in MuJoCo and PyBullet; then a markdown table + JSON + plot
+# (rotation / translation error, MPJPE, CD, S1-S3, penetration, wall-clock per clip and per stage).
+#
+# One job = one clip x hand: stages 1-2 once, then for each simulator residual physics + the planners. Jobs are
+# independent (each writes only runs/bench__CLIP__HAND__*), so the same file runs
+#   bash sweeps/bench_transfer.sh                       every job in turn, then the aggregation
+#   bash sweeps/bench_transfer.sh list                  job ids and what they run
+#   bash sweeps/bench_transfer.sh job K                 job K only, e.g. under GNU parallel:
+#       bash sweeps/bench_transfer.sh ids | parallel -j2 bash sweeps/bench_transfer.sh job {} && \
+#       bash sweeps/bench_transfer.sh aggregate
+#   SLURM_ARRAY_TASK_ID=K bash sweeps/bench_transfer.sh (sbatch --array=0-$((N-1)) sweeps/bench_transfer.sh)
+#   bash sweeps/bench_transfer.sh aggregate             table from the run folders -> runs/bench_transfer.{md,json,png}
+# Env: CLIPS (real | synthetic | all, default all), HANDS (default "shadow eyesight"), SIMS (default
+#      "mujoco pybullet"), MUJOCO_PLANNERS (default "sampling gradient"), PYBULLET_PLANNERS (default "gradient"),
+#      PREFIX (run-name prefix, default bench).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL="${MUJOCO_GL:-egl}"
+PREFIX="${PREFIX:-bench}"
+HANDS=(${HANDS:-shadow eyesight})
+SIMS=(${SIMS:-mujoco pybullet})
+MUJOCO_PLANNERS="${MUJOCO_PLANNERS:-sampling gradient}"
+PYBULLET_PLANNERS="${PYBULLET_PLANNERS:-gradient}"
+DATA=../shared/data
+# name|demo spec|frames window (60 frames: DexMV's lift of the mustard bottle, TACO's lift-off of the tool)
+REAL=("dexmv_mustard|$DATA/dexmv_relocate_mustard|50:110" "taco_017|$DATA/taco/20231104_017.pkl|20:80")
+SYNTH=()
+for spec in ${SYNTHETIC:-lift:box lift:cylinder lift:mug rotate:box rotate:cylinder slide:box slide:duck \
+                         place:mug}; do
+  SYNTH+=("syn_${spec//:/_}|synthetic:$spec|")
+done
+case "${CLIPS:-all}" in
+  real) ALL=("${REAL[@]}") ;;
+  synthetic) ALL=("${SYNTH[@]}") ;;
+  all) ALL=("${REAL[@]}" "${SYNTH[@]}") ;;
+  *) echo "CLIPS must be real, synthetic or all" >&2; exit 2 ;;
+esac
+JOBS=()
+for clip in "${ALL[@]}"; do for hand in "${HANDS[@]}"; do JOBS+=("$clip|$hand"); done; done
+
+run_job() {
+  IFS='|' read -r name spec frames hand <<<"${JOBS[$1]}"
+  local base="${PREFIX}__${name}__${hand}"
+  local fr=()
+  [[ -n "$frames" ]] && fr=(--frames "$frames")
+  [[ -f "runs/${base}__transfer/transfer.pt" ]] ||
+    python quasisim_transfer.py --demo "$spec" "${fr[@]}" --hand "$hand" --run-name "${base}__transfer"
+  for sim in "${SIMS[@]}"; do
+    python residual_train.py --transfer "runs/${base}__transfer/transfer.pt" --sim "$sim" \
+      --run-name "${base}__${sim}__residual"
+    planners="$MUJOCO_PLANNERS"
+    [[ "$sim" == pybullet ]] && planners="$PYBULLET_PLANNERS"
+    for planner in $planners; do
+      python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
+        --residual "runs/${base}__${sim}__residual/residual.pt" --sim "$sim" --planner "$planner" \
+        --run-name "${base}__${sim}__${planner}"
+    done
+  done
+}
+
+aggregate() {
+  python sweeps/aggregate.py --runs "runs/${PREFIX}__*" --out "runs/${PREFIX}_transfer"
+}
+
+case "${1:-}" in
+  list) for i in "${!JOBS[@]}"; do echo "$i ${JOBS[$i]}"; done ;;
+  ids) seq 0 $((${#JOBS[@]} - 1)) ;;
+  job) run_job "$2" ;;
+  aggregate) aggregate ;;
+  "")
+    if [[ -n "${SLURM_ARRAY_TASK_ID:-}" ]]; then
+      run_job "$SLURM_ARRAY_TASK_ID"
+    else
+      for i in "${!JOBS[@]}"; do run_job "$i"; done
+      aggregate
+    fi ;;
+  *) echo "usage: $0 [list | ids | job K | aggregate]" >&2; exit 2 ;;
+esac

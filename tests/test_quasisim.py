@@ -1,0 +1,221 @@
+"""The quasi-physical simulator: SDF, gradients, physics sanity, identification (issue 4)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import quasisim_transfer as qt
+
+torch.set_num_threads(1)
+
+BOX = 0.06  # edge [m] of the test box
+STIFF = qt.curriculum_rows("table4")[-1]
+
+
+def box_sim(substeps=2, table=True, **kw):
+    box = trimesh.creation.box((BOX, BOX, BOX))
+    return qt.QuasiSim(box.vertices, box.faces, fps=30, substeps=substeps, table_z=0.0 if table else None, **kw)
+
+
+def rest_pose(sim):
+    """Box resting on the table: its lowest hull point at z=0 (plus the static sag is left to the sim)."""
+    return torch.tensor([0.0, 0.0, BOX / 2], dtype=torch.float64), torch.tensor([1.0, 0, 0, 0], dtype=torch.float64)
+
+
+def far_hand(T):
+    return torch.full((T, 1, 3), 1.0, dtype=torch.float64)
+
+
+def squeeze_hand(T, lift=0.05, depth=0.0002):
+    """Two fingertip pads (3x3 points, 1 cm square) pressing opposite faces of the box `depth` deep, holding still for
+    T/4 frames (the grasp settles), then rising by `lift`. (Two single points would let the box spin about them.)"""
+    g = torch.linspace(-0.005, 0.005, 3, dtype=torch.float64)
+    yz = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    x = BOX / 2 - depth
+    pad = torch.cat([torch.full((9, 1), x, dtype=torch.float64), yz[:, :1], yz[:, 1:] + BOX / 2], 1)
+    pts = torch.cat([pad, pad * torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)])
+    up = torch.zeros(T, 1, 3, dtype=torch.float64)
+    up[T // 4:, 0, 2] = torch.linspace(0, lift, T - T // 4)
+    return pts[None] + up
+
+
+def test_sdf_sphere_matches_analytic():
+    s = trimesh.creation.icosphere(4, radius=0.05)
+    sim = qt.QuasiSim(s.vertices, s.faces, fps=30)
+    p = torch.tensor(np.random.default_rng(0).uniform(-0.075, 0.075, (2000, 3)))
+    d, n = sim.sdf_lookup(p)
+    ref = p.norm(dim=1) - 0.05
+    assert (d - ref).abs().mean() < 6e-4  # icosphere facets are ~0.2 mm inside the sphere
+    assert (d - ref).abs().max() < 3e-3
+    ok = p.norm(dim=1) > 0.01
+    assert ((n * p / p.norm(dim=1, keepdim=True)).sum(1)[ok] > 0.98).all()
+    far = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64)  # beyond the grid: distance still grows
+    assert abs(sim.sdf_lookup(far)[0].item() - 0.45) < 0.01
+
+
+def test_sdf_sign_survives_a_hole():
+    """A box with one face missing (not watertight): inside stays inside (winding numbers), outside outside."""
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    keep = box.face_normals[:, 2] < 0.5  # drop the top face's two triangles
+    sdf = qt.build_object_sdf(box.vertices, box.faces[keep], spacing=0.005)
+    vals, lo, h = sdf["values"], sdf["origin"], sdf["spacing"]
+
+    def at(p):
+        i = np.round((np.asarray(p) - lo) / h).astype(int)
+        return vals[tuple(i)]
+
+    assert at([0, 0, 0]) < -0.04
+    assert at([0, 0, -0.03]) < -0.015
+    assert at([0.08, 0, 0]) > 0.025
+    assert at([0, 0, -0.08]) > 0.025
+
+
+def test_sdf_lookup_gradcheck():
+    sim = box_sim()
+    p = torch.tensor(np.random.default_rng(1).uniform(-0.05, 0.05, (12, 3)), requires_grad=True)
+    p.data[0] = torch.tensor([0.2, 0.0111, -0.0133])  # one beyond the grid (off the cell faces: FD straddles no kink)
+    assert torch.autograd.gradcheck(lambda x: sim.sdf_lookup(x), (p,), eps=1e-6, atol=1e-5)
+
+
+def test_free_fall_matches_analytic():
+    sim = box_sim(substeps=4, table=False)
+    sim.set_S(dict(mass=0.3, inertia_diag=[1e-4] * 3, lin_damping=1e-12, ang_damping=1e-12))
+    T = 31
+    out = sim.rollout(far_hand(T), STIFF, [0, 0, 1.0], [1, 0, 0, 0], vel0=[0.1, 0, 0.5])
+    t = torch.arange(T, dtype=torch.float64) / 30
+    z = 1.0 + 0.5 * t - 0.5 * 9.81 * t**2
+    n = t * 30 * 4
+    dt = 1 / 120  # semi-implicit Euler's exact discrete answer, and its O(dt) distance to the analytic one
+    z_discrete = 1.0 + 0.5 * t - 9.81 * dt**2 * n * (n + 1) / 2
+    assert torch.allclose(out["pos"][:, 2], z_discrete, atol=1e-9)
+    assert (out["pos"][:, 2] - z).abs().max() <= 9.81 * dt * 1.0 / 2 + 1e-9
+    assert torch.allclose(out["pos"][:, 0], 0.1 * t, atol=1e-9)
+    assert torch.allclose(out["quat"], torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(T, 4))
+
+
+def test_resting_object_stays_put():
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    out = sim.rollout(far_hand(61), STIFF, pos, quat)
+    drift = (out["pos"] - pos).norm(dim=1)
+    assert drift.max() < 1e-3
+    assert qt.quat_to_mat(out["quat"][-1])[2, 2] > math.cos(math.radians(0.5))
+
+
+@pytest.mark.parametrize("mu, lifted", [(1.0, True), (0.01, False)])
+def test_squeeze_lifts_with_friction_and_slips_without(mu, lifted):
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = squeeze_hand(40)
+    row = dict(STIFF, mu=mu)
+    # the pads are 18 of a 1,000-point hand: each point carries 1/1000 of the whole-hand stiffness (squeeze ~30 N;
+    # friction 30 mu N against a weight of 0.85 N)
+    rise = sim.rollout(hand, row, pos, quat, cull=False, share=1000)["pos"][-1, 2] - pos[2]
+    if lifted:
+        assert rise > 0.9 * 0.05
+    else:
+        assert rise < 0.2 * 0.05
+
+
+def test_stiffest_stage_does_not_gain_energy():
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    tilt = torch.tensor([math.cos(0.2), math.sin(0.2), 0.0, 0.0], dtype=torch.float64)
+    T = 60
+    sim_state = sim.init_state(pos + torch.tensor([0, 0, 0.05], dtype=torch.float64), tilt, num_points=1)
+    S = sim.S()
+    S["damping6"] = torch.zeros(6, 6, dtype=torch.float64)
+    params = sim._point_params(STIFF, 1, 1)
+    hand, hv = torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)
+    m, inertia = S["mass"].item(), S["inertia_diag"].detach()
+
+    def energy(s):
+        R = qt.quat_to_mat(s["q"])
+        w_body = R.T @ s["vw"][3:]
+        return 0.5 * m * s["vw"][:3].square().sum() + 0.5 * (inertia * w_body**2).sum() + m * 9.81 * s["x"][2]
+
+    e0 = energy(sim_state).item()
+    with torch.no_grad():
+        for _ in range(T * sim.substeps):
+            sim_state = sim.step(sim_state, hand, hv, params, S)
+            assert energy(sim_state).item() <= e0 + 1e-6
+    assert sim_state["vw"].norm() < 0.05  # it came to rest on the table
+
+
+def push_scene(sim, T=30):
+    """A soft-contact finger of 20 points pushing the box off-centre along +x: it slides and turns."""
+    rng = np.random.default_rng(2)
+    blob = torch.tensor(rng.normal(scale=0.004, size=(20, 3)) + [-BOX / 2 - 0.004, 0.015, BOX / 2])
+    path = torch.zeros(T, 1, 3, dtype=torch.float64)
+    path[:, 0, 0] = torch.linspace(0, 0.04, T)
+    return blob[None] + path
+
+
+SOFT = dict(alpha=0.0, d_c=0.01, k_n=2e3, k_d=20.0, k_f=1e4, mu=0.5)
+
+
+def test_rollout_gradients_match_finite_differences():
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = push_scene(sim, T=12)
+    ctrl = torch.zeros(12, 1, 3, dtype=torch.float64, requires_grad=True)  # a per-frame offset of the finger
+    w = torch.tensor(np.random.default_rng(3).normal(size=7))
+
+    def loss():
+        out = sim.rollout(hand + ctrl, SOFT, pos, quat)
+        return (torch.cat([out["pos"][-1], out["quat"][-1]]) * w).sum() + out["pos"][6:, 0].sum()
+
+    loss().backward()
+    g_ctrl, g_S = ctrl.grad.clone(), [p.grad.clone() for p in sim.S_parameters()]
+    assert g_ctrl.abs().max() > 1e-3 and g_S[0].abs() > 1e-6  # the scene really couples controls, mass and motion
+    eps = 1e-6
+    with torch.no_grad():
+        for t, k in [(3, 0), (5, 1), (8, 2), (10, 0)]:
+            ctrl[t, 0, k] += eps
+            lp = loss().item()
+            ctrl[t, 0, k] -= 2 * eps
+            lm = loss().item()
+            ctrl[t, 0, k] += eps
+            assert (lp - lm) / (2 * eps) == pytest.approx(g_ctrl[t, 0, k].item(), rel=2e-3, abs=1e-6)
+        for p, g in zip(sim.S_parameters(), g_S, strict=True):
+            idx = (0,) * p.dim()
+            p[idx] += eps
+            lp = loss().item()
+            p[idx] -= 2 * eps
+            lm = loss().item()
+            p[idx] += eps
+            assert (lp - lm) / (2 * eps) == pytest.approx(g[idx].item(), rel=2e-3, abs=1e-7)
+
+
+def test_culling_changes_nothing():
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = push_scene(sim, T=10)
+    far = torch.full((10, 30, 3), 0.5, dtype=torch.float64)
+    pts = torch.cat([hand, far], 1).requires_grad_(True)
+    a = sim.rollout(pts, SOFT, pos, quat, cull=True)
+    b = sim.rollout(pts, SOFT, pos, quat, cull=False)
+    assert torch.allclose(a["pos"], b["pos"], atol=1e-12) and torch.allclose(a["quat"], b["quat"], atol=1e-12)
+    ga = torch.autograd.grad(a["pos"].sum(), pts)[0]
+    gb = torch.autograd.grad(b["pos"].sum(), pts)[0]
+    assert torch.allclose(ga, gb, atol=1e-10)
+
+
+def test_identification_recovers_known_S():
+    torch.manual_seed(0)
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = push_scene(sim, T=30)
+    true = dict(mass=0.25, inertia_diag=[1.5e-4, 1.5e-4, 1.5e-4], lin_damping=1e-3, ang_damping=1e-5)
+    sim.set_S(true)
+    with torch.no_grad():
+        ref = sim.rollout(hand, SOFT, pos, quat)
+    assert (ref["pos"][-1, 0] - pos[0]) > 0.01  # it moved
+    sim.set_S(dict(true, mass=0.4, inertia_diag=[0.8e-4] * 3))
+    info = qt.identify_S(sim, lambda: sim.rollout(hand, SOFT, pos, quat), ref["pos"], ref["quat"], iters=150, lr=0.03)
+    S = {k: v.detach().numpy() for k, v in sim.S().items()}
+    assert abs(S["mass"] / 0.25 - 1) < 0.1, (S, info)
+    assert np.all(np.abs(S["inertia_diag"][2] / 1.5e-4 - 1) < 0.1), (S, info)
