@@ -64,7 +64,7 @@ class Args:
 
     # ---- MPC cost (errors are divided by the success-level-1 sizes, so the terms are dimensionless) ----
     horizon: int = 8
-    """look-ahead q in frames"""
+    """look-ahead q of the sampling planner, in frames"""
     w_object: float = 1.0
     """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
     w_keypoint: float = 0.1
@@ -75,6 +75,8 @@ class Args:
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
 
     # ---- gradient planner ----
+    grad_horizon: int = 3
+    """look-ahead q of the gradient planner, in frames (each frame is differentiated through, so it costs more)"""
     grad_steps: int = 10
     """gradient steps per frame (seed: 10)"""
     grad_lr: float = 1e-4
@@ -130,27 +132,6 @@ def load_checkpoint(path: str, kind: str) -> dict:
 
 def as_numpy(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-
-
-def transfer_demo(ckpt: dict, path: str) -> Demo:
-    """The demo window the transfer tracked, rebuilt from the demo-v1 arrays stored in transfer.pt."""
-    arrays = ckpt.get("demo")
-    if not isinstance(arrays, dict):
-        raise InputError(f"{path}: field 'demo' missing (the demo-v1 arrays of the window)")
-    kw = {}
-    for f in fields(Demo):
-        if f.name in arrays:
-            v = arrays[f.name]
-            kw[f.name] = v if isinstance(v, str) else as_numpy(v)
-    kw["fps"] = float(ckpt.get("fps", kw.get("fps", 30.0)))
-    kw.setdefault("source", str(arrays.get("source", "transfer.pt")))
-    kw["path"] = str(ckpt.get("demo_path", path))
-    for f in fields(Demo):
-        kw.setdefault(f.name, None)
-    demo = Demo(**kw)
-    if not demo.has_object:
-        raise InputError(f"{path}: the demo has no object; mpc_track tracks an object's motion")
-    return demo
 
 
 def nominal_controls(transfer: dict, residual: dict | None, paths: tuple[str, str | None]) -> np.ndarray:
@@ -315,46 +296,46 @@ class QuasiModel:
     soften_samples: int = 1
 
 
-def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim) -> QuasiModel:
-    """The gradient planner's quasi simulator. residual: the corrected one of residual.pt (residual physics and
-    control transformation); base / base-soften: transfer.pt's quasi simulator (its S, its last curriculum row) on
-    the target scene's table, as residual_train builds it, without residual or control transformation."""
+def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim, residual: dict | None = None) -> QuasiModel:
+    """The gradient planner's quasi simulator. residual: the corrected one of residual.pt (residual physics, and its
+    control transformation turns planned hand motion into PD targets); base / base-soften: transfer.pt's quasi
+    simulator (its S, its last curriculum row) on the target scene's table, as residual_train builds it, without
+    residual or control transformation. The hand's point set is transfer.pt's."""
+    body = torch.as_tensor(transfer["hand_point_body"], dtype=torch.long)
+    local = torch.as_tensor(transfer["hand_point_local"], dtype=torch.float64)
+    fk = qt.TorchFK(hand)
+    control = None
     if args.model == "residual":
-        if not args.residual:
+        if residual is None:
             raise InputError("--planner gradient --model residual needs --residual (or use --model base)")
-        st = rt.load_corrected_sim(args.residual)
-        roll = st.corrected.rollout
-        control = _control_of(st)
+        corrected = rt.load_corrected_sim(args.residual)
+        roll, row = corrected.rollout, corrected.row
+        # the control transformation sees the hand-point subset it was trained on (residual_train.build_stage3)
+        g = torch.Generator().manual_seed(int(residual["args"]["seed"]))
+        subset = torch.randperm(len(body), generator=g)[: int(residual["control_transform"]["config"]["hand_points"])]
+
+        def control(q_now, q_next, obj_pos, obj_quat):
+            pts = fk.transform_points(q_now, body[subset], local[subset])
+            obj = rt.object_points_world(corrected.qs, obj_pos, obj_quat)
+            return corrected.control(q_now, q_next, pts, obj, torch.cat([obj_pos, obj_quat]))
     else:
         st = rt.build_stage3(transfer, hand, demo, sim, rt.Args())
-        roll = st.qs.rollout
-        control = None
+        roll, row = st.qs.rollout, st.row
     g = torch.Generator().manual_seed(args.seed)
-    keep = torch.randperm(len(st.point_body), generator=g)[: args.mpc_points]
-    return QuasiModel(rollout=roll, row=st.row, fk=st.fk, point_body=st.point_body[keep],
-                      point_local=st.point_local[keep], control=control,
+    keep = torch.randperm(len(body), generator=g)[: args.mpc_points]
+    return QuasiModel(rollout=roll, row=row, fk=fk, point_body=body[keep], point_local=local[keep], control=control,
                       soften=args.soften if args.model == "base-soften" else 0.0, soften_samples=args.soften_samples)
 
 
-def _control_of(st):
-    """PD targets of one planned step through the residual stage's control transformation (rt.target_ctrl)."""
-
-    def control(q_now, q_next, obj_pos, obj_quat):
-        q = torch.stack([q_now, q_next])
-        return rt.target_ctrl(st, q, obj_pos[None].expand(2, 3), obj_quat[None].expand(2, 4))[1]
-
-    return control
-
-
 class GradientPlanner:
-    """Seed A.3: at frame n, from the target simulator's actual hand and object state, optimise the next `horizon`
+    """Seed A.3: at frame n, from the target simulator's actual hand and object state, optimise the next `grad_horizon`
     frames of the hand motion (joint-space offsets on the nominal plan) through the quasi simulator for
     `grad_steps` gradient steps; execute the first frame's PD targets; shift the plan."""
 
     def __init__(self, model: QuasiModel, hand, nominal_q: np.ndarray, ref: Reference, args: Args):
         self.m, self.hand, self.args, self.ref = model, hand, args, ref
         self.nominal_q = torch.as_tensor(nominal_q, dtype=torch.float64)
-        self.delta = torch.zeros(args.horizon, self.nominal_q.shape[1], dtype=torch.float64)
+        self.delta = torch.zeros(args.grad_horizon, self.nominal_q.shape[1], dtype=torch.float64)
         self.rng = np.random.default_rng(args.seed)
         jt = qt.hand_model(hand).jnt_type
         slide = torch.as_tensor(jt == mujoco.mjtJoint.mjJNT_SLIDE)
@@ -374,7 +355,7 @@ class GradientPlanner:
 
     def __call__(self, n: int, sim) -> np.ndarray:
         a, m, T = self.args, self.m, len(self.nominal_q)
-        frames = np.minimum(np.arange(n + 1, n + 1 + a.horizon), T - 1)
+        frames = np.minimum(np.arange(n + 1, n + 1 + a.grad_horizon), T - 1)
         f64 = torch.float64
         q_now = torch.as_tensor(sim.hand_qpos(), dtype=f64)
         pos, quat = (torch.as_tensor(x, dtype=f64) for x in sim.object_pose())
@@ -667,6 +648,15 @@ def mujoco_qpos_frames(scene, traj: Trajectory) -> np.ndarray:
 # ==== MAIN ====
 
 
+def residual_wall_s(path: str | None) -> float | None:
+    """residual_train's wall-clock, from the result.json it writes beside residual.pt."""
+    res = os.path.join(os.path.dirname(path), "result.json") if path else ""
+    if not os.path.isfile(res):
+        return None
+    with open(res) as f:
+        return json.load(f).get("wall_s")
+
+
 def make_run_dir(args: Args) -> tuple[str, str]:
     name = args.run_name or f"mpc_track__{args.planner}__{args.seed}__{int(time.time())}"
     run_dir = os.path.join("runs", name)
@@ -701,16 +691,15 @@ def main(args: Args) -> dict:
         return out
     t_start = time.time()
     torch.manual_seed(args.seed)
-    transfer = load_checkpoint(args.transfer, "transfer")
+    transfer = rt.load_transfer(args.transfer)
     residual = load_checkpoint(args.residual, "residual") if args.residual else None
     if residual is not None and residual.get("sim") not in (None, args.sim):
         raise InputError(f"{args.residual}: fitted to sim {residual.get('sim')!r}, not --sim {args.sim}")
     if args.planner == "sampling" and args.sim != "mujoco":
         raise InputError("--planner sampling rolls out copies of the target MuJoCo: use it with --sim mujoco")
-    for k in ("hand", "robot_qpos"):
-        if k not in transfer:
-            raise InputError(f"{args.transfer}: field {k!r} missing")
-    demo = transfer_demo(transfer, args.transfer)
+    demo = rt.demo_of(transfer, args.transfer)
+    if not demo.has_object:
+        raise InputError(f"{args.transfer}: the demo has no object; mpc_track tracks an object's motion")
     hand = load_hand(transfer["hand"], **dict(transfer.get("hand_params") or {}))
     nominal = nominal_controls(transfer, residual, (args.transfer, args.residual))
     if len(nominal) != demo.num_frames:
@@ -734,7 +723,7 @@ def main(args: Args) -> dict:
         if p == "sampling":
             planner = SamplingPlanner(sim, nominal, ref, hand, args)
         elif p == "gradient":
-            planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim), hand,
+            planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim, residual), hand,
                                       nominal_qpos(transfer, residual, hand, nominal), ref, args)
         trajs[p] = run_rollout(sim, p, nominal, planner)
         metrics[p] = trajectory_metrics(demo, hand, trajs[p])
@@ -743,11 +732,12 @@ def main(args: Args) -> dict:
     traj = trajs[args.planner]
 
     out = summary(metrics[args.planner])
-    stage_wall = {"transfer": transfer.get("wall_s"), "residual": (residual or {}).get("wall_s")}
+    stage_wall = {"transfer": transfer.get("wall_s"), "residual": residual_wall_s(args.residual)}
     stage_wall = {k: float(v) for k, v in stage_wall.items() if isinstance(v, int | float)}
     stage_wall.update({p: trajs[p].wall_s for p in planners})
-    out.update(planner=args.planner, sim=args.sim, hand=hand.name, frames=demo.num_frames, run=name,
-               demo=str(transfer.get("demo_path", "")), residual=args.residual, stage_wall_s=stage_wall)
+    out.update(planner=args.planner, model=args.model if args.planner == "gradient" else "-", sim=args.sim,
+               hand=hand.name, frames=demo.num_frames, run=name, demo=str(transfer.get("demo_path", "")),
+               residual=args.residual, stage_wall_s=stage_wall)
     # the MuJoCo description of the scene (the PyBullet twin is built from the same one), for replay and video
     if args.sim == "mujoco":
         scene = main_sim

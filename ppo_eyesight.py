@@ -80,8 +80,12 @@ class Args:
     w_grasp: float = 0.5
     """weight of the grasp term (ours, beyond the thesis): 1 while the thumb and the index or middle finger both
     touch the block, i.e. an opposing grasp; the thesis's contact term alone rewards pushing the block around"""
-    w_success: float = 10.0
-    """terminal bonus when the block ends the episode within 8 mm of the target (0 disables it)"""
+    w_success: float = 2.0
+    """success bonus when the block is within 8 mm of the target (0 disables it)"""
+    dense_success: bool = True
+    """pay the success bonus on every step within 8 mm (ours: it teaches holding at the target); with
+    --no-dense-success only at the episode's last step (the thesis's terminal bonus). Episode success is always
+    judged at the last step"""
     lift_height: float = 0.08
     """target point: this far (m) above the block's starting centre"""
     box_size: float = 0.04
@@ -283,8 +287,8 @@ class LiftVec:
 
     def __init__(self, num_envs: int = 16, obs: str = "joint+control+box+force", controller: str = "delta",
                  preset: str = "fast", delta_scale: float = 0.1, w_target: float = 1.0, target_sigma: float = 0.05,
-                 w_lifted: float = 0.5, w_contact: float = 0.25, w_grasp: float = 0.5, w_success: float = 10.0,
-                 lift_height: float = 0.08,
+                 w_lifted: float = 0.5, w_contact: float = 0.25, w_grasp: float = 0.5, w_success: float = 2.0,
+                 dense_success: bool = True, lift_height: float = 0.08,
                  box_size: float = 0.04, box_size_range: tuple[float, float] = (0.032, 0.048),
                  box_pos_range: float = 0.015, nthread: int = 2, seed: int = 0):
         check_choice(controller, CONTROLLERS, "--controller")
@@ -293,7 +297,7 @@ class LiftVec:
         self.n, self.controller, self.preset = num_envs, controller, preset
         self.delta_scale, self.lift_height = delta_scale, lift_height
         self.w = dict(target=w_target, lifted=w_lifted, contact=w_contact, grasp=w_grasp, success=w_success)
-        self.sigma = target_sigma
+        self.sigma, self.dense_success = target_sigma, dense_success
         self.box_size, self.size_range, self.pos_range_max = box_size, tuple(box_size_range), box_pos_range
         # curriculum-controlled sampling: offsets up to pos_range, sides in [size_min, size_range[1]]
         self.pos_range = box_pos_range if self.randombox else 0.0
@@ -399,7 +403,8 @@ class LiftVec:
         truncated = self.t >= EPISODE_STEPS
         success = truncated & (dist < SUCCESS_RADIUS)
         terms = dict(target=np.exp(-((dist / self.sigma) ** 2)), lifted=-on_floor.astype(float),
-                     contact=touching.astype(float), grasp=grasp.astype(float), success=success.astype(float))
+                     contact=touching.astype(float), grasp=grasp.astype(float),
+                     success=(dist < SUCCESS_RADIUS if self.dense_success else success).astype(float))
         reward = sum(self.w[k] * v for k, v in terms.items())
         self.ep_return += reward
         info = {f"r_{k}": v for k, v in terms.items()}
@@ -582,7 +587,8 @@ def normalize_obs(obs: np.ndarray, rms: RunningMeanStd) -> np.ndarray:
 def env_kwargs(args: Args) -> dict:
     """The Args fields that are EyesightLift-v0 / LiftVec keyword arguments."""
     names = ("obs", "controller", "preset", "delta_scale", "w_target", "target_sigma", "w_lifted", "w_contact",
-             "w_grasp", "w_success", "lift_height", "box_size", "box_size_range", "box_pos_range", "nthread")
+             "w_grasp", "w_success", "dense_success", "lift_height", "box_size", "box_size_range", "box_pos_range",
+             "nthread")
     return {k: getattr(args, k) for k in names}
 
 

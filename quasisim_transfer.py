@@ -692,7 +692,12 @@ def list_demos(data_dir: str = REAL_DATA_DIR) -> dict:
 def load_demo(spec: str, frames: str | None = None, mano_dir: str | None = None) -> Demo:
     """A demo-v1 .npz, a DexMV folder, a TACO .pkl, a MediaPipe .pkl, a GRAB .npz / ARCTIC .mano.npy (with smplx and
     MANO files), or "synthetic:TASK:OBJECT"; validated, then cut to `frames` ("START:END")."""
-    if not os.path.exists(spec):
+    if spec.startswith("synthetic:"):
+        parts = spec.split(":")
+        if len(parts) != 3:
+            raise InputError(f"--demo: expected synthetic:TASK:OBJECT, got {spec!r}")
+        demo = synthetic_demo(parts[1], parts[2])
+    elif not os.path.exists(spec):
         raise InputError(f"{spec}: no such file or folder")
     elif os.path.isdir(spec):
         if not (os.path.isdir(os.path.join(spec, "hand_pose")) and os.path.isdir(os.path.join(spec, "object_pose"))):
@@ -1094,32 +1099,60 @@ class TorchFK(torch.nn.Module):
         for s in range(m.nsite):
             mujoco.mju_quat2Mat(srot[s], m.site_quat[s])
         self.site_names = [m.site(i).name for i in range(m.nsite)]
+        ancestor = np.zeros((m.nbody, m.njnt), dtype=bool)  # joint j moves body b
+        for b in range(1, m.nbody):
+            ancestor[b] = ancestor[m.body_parentid[b]]
+            ancestor[b, m.body_jntadr[b]:m.body_jntadr[b] + m.body_jntnum[b]] = True
+        self.register_buffer("ancestor", torch.as_tensor(ancestor))
+        self.register_buffer("jnt_slide", torch.as_tensor(m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE))
+        self.register_buffer("jnt_qposadr", torch.as_tensor(m.jnt_qposadr, dtype=torch.long))
         self.register_buffer("site_body", torch.as_tensor(m.site_bodyid, dtype=torch.long))
         self.register_buffer("site_pos", torch.as_tensor(m.site_pos, dtype=torch.float64))
 
     def forward(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self._kinematics(q)[:2]
+
+    def _kinematics(self, q: torch.Tensor):
+        """Body poses, and each joint's world axis and anchor (what mj_kinematics calls xaxis, xanchor)."""
         dt = q.dtype
         batch = q.shape[:-1]
         theta = q - self.qpos0.to(dt)
         eye = torch.eye(3, dtype=dt, device=q.device)
         pos = [torch.zeros(*batch, 3, dtype=dt, device=q.device)]
         rot = [eye.expand(*batch, 3, 3)]
+        axes, anchors = [], []
         for b in range(1, self.nbody):
             pp, pr = pos[self.parent[b]], rot[self.parent[b]]
             p = pp + pr @ self.body_pos[b].to(dt)
             r = pr @ self.body_rot[b].to(dt)
             for j, adr, slide in self.joints[b]:
                 a = theta[..., adr, None, None]
-                if slide:
-                    p = p + (r @ self.jnt_axis[j].to(dt)) * a[..., 0]
-                    continue
                 jp = self.jnt_pos[j].to(dt)
-                anchor = p + r @ jp
+                axes.append(r @ self.jnt_axis[j].to(dt))
+                anchors.append(p + r @ jp)
+                if slide:
+                    p = p + axes[-1] * a[..., 0]
+                    continue
                 r = r @ (eye + torch.sin(a) * self.jnt_skew[j].to(dt) + (1 - torch.cos(a)) * self.jnt_skew2[j].to(dt))
-                p = anchor - r @ jp
+                p = anchors[-1] - r @ jp
             pos.append(p)
             rot.append(r)
-        return torch.stack(pos, -2), torch.stack(rot, -3)
+        return torch.stack(pos, -2), torch.stack(rot, -3), torch.stack(axes, -2), torch.stack(anchors, -2)
+
+    def site_jacobian(self, q: torch.Tensor, site_names) -> tuple[torch.Tensor, torch.Tensor]:
+        """Site positions (..., K, 3) and their analytic Jacobian d pos / d qpos (..., K, 3, nq): a slide moves a
+        site along its axis, a hinge about its anchor (axis x (site - anchor)), for the joints above the site."""
+        pos, rot, axis, anchor = self._kinematics(q)
+        idx = torch.as_tensor(self.site_index(site_names), device=q.device)
+        body = self.site_body[idx]
+        x = pos[..., body, :] + torch.einsum("...kij,kj->...ki", rot[..., body, :, :], self.site_pos[idx].to(q.dtype))
+        lever = torch.where(self.jnt_slide[:, None], 0.0, x[..., :, None, :] - anchor[..., None, :, :])
+        axis = axis[..., None, :, :].expand_as(lever)
+        jac = torch.where(self.jnt_slide[:, None], axis, torch.linalg.cross(axis, lever))  # (..., K, njnt, 3)
+        jac = jac * self.ancestor[body][..., None].to(q.dtype)
+        out = torch.zeros(*jac.shape[:-3], len(idx), 3, self.nq, dtype=q.dtype, device=q.device)
+        out[..., self.jnt_qposadr] = jac.transpose(-1, -2)
+        return x, out
 
     def site_index(self, names) -> list[int]:
         missing = [n for n in names if n not in self.site_names]
@@ -1325,39 +1358,60 @@ def _root_init(hand: Hand, fk: TorchFK, q_rest: np.ndarray, robot_sites, human_p
 
 
 def _track_sites(hand: Hand, fk: TorchFK, q0: np.ndarray, sites, target: np.ndarray, weight: np.ndarray, iters: int,
-                 smooth: float, lr: float) -> tuple[np.ndarray, float]:
-    """Joint trajectory (T, nq) whose sites follow target (T, K, 3): all frames at once with Adam on
-    mean weighted squared keypoint error (mm^2) + smooth * mean squared site acceleration (mm^2 per frame^2) +
-    1e-2 * smooth * mean squared joint acceleration (rad^2), projected onto the joint limits after every step."""
-    tgt = torch.as_tensor(target * 1000.0, dtype=torch.float32)
-    w = torch.as_tensor(weight / weight.mean(), dtype=torch.float32)
-    q0 = project_qpos(hand, torch.as_tensor(q0, dtype=torch.float32))
-    trans = q0[:, :3].clone().requires_grad_()
-    rest = q0[:, 3:].clone().requires_grad_()
-    opt = torch.optim.Adam([{"params": [trans], "lr": lr * 0.02}, {"params": [rest], "lr": lr}])
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(iters, 1), eta_min=lr * 0.02)
-    loss = torch.zeros(())
-    for _ in tqdm.trange(iters, desc=f"IK {hand.name}", leave=False, disable=len(target) * iters < 100_000):
-        q = project_qpos(hand, torch.cat([trans, rest], 1))
-        x = fk.site_positions(q, sites) * 1000.0
-        loss = (((x - tgt) ** 2).sum(-1) * w).mean()
-        if smooth > 0 and len(q) > 2:
-            loss = loss + smooth * ((x[2:] - 2 * x[1:-1] + x[:-2]) ** 2).sum(-1).mean()
-            loss = loss + 1e-2 * smooth * ((q[2:, 3:] - 2 * q[1:-1, 3:] + q[:-2, 3:]) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        loss = loss.detach()
-        opt.step()
-        sched.step()
-        with torch.no_grad():
-            q = project_qpos(hand, torch.cat([trans, rest], 1), couple=False)
-            trans.copy_(q[:, :3])
-            rest.copy_(q[:, 3:])
-    if not torch.isfinite(loss):
-        raise RuntimeError(f"IK of hand {hand.name} diverged (loss {loss.item()})")
-    with torch.no_grad():
-        q = project_qpos(hand, torch.cat([trans, rest], 1).double())
-    return q.numpy(), loss.item()
+                 smooth: float) -> tuple[np.ndarray, float]:
+    """Joint trajectory (T, nq) whose sites follow target (T, K, 3), all frames at once: projected Levenberg-Marquardt
+    on the weighted keypoint residuals (mm) plus a temporal smoothness residual sqrt(smooth) * L * (q_t - mean of
+    q_t-1, q_t+1), neighbours taken from the previous iterate (L: 1000 mm per m for slides, 50 mm per rad for
+    hinges, roughly a phalanx's lever). Analytic Jacobians (TorchFK.site_jacobian); joint limits and couplings by
+    projection after every step, so no iterate leaves them. Returns q and the final mean cost per frame."""
+    T, nq = q0.shape
+    q = project_qpos(hand, torch.as_tensor(q0, dtype=torch.float64), couple=False)
+    tgt = torch.as_tensor(target * 1000.0, dtype=torch.float64)
+    sw = torch.as_tensor(np.sqrt(weight / weight.mean()), dtype=torch.float64)[:, None]
+    scale = torch.where(fk.jnt_slide, 1000.0, 50.0).to(torch.float64)[torch.argsort(fk.jnt_qposadr)]
+    ss = float(np.sqrt(smooth))
+    couplings = _hand_info(hand.spec_xml)["couplings"]
+    lo = torch.as_tensor(hand.joint_range[:, 0])
+    hi = torch.as_tensor(hand.joint_range[:, 1])
+    eye = torch.eye(nq, dtype=torch.float64)
+    lam = torch.full((T, 1, 1), 1e-3, dtype=torch.float64)
+
+    def residual(qp, jacobian=False):
+        qe = project_qpos(hand, qp)
+        if not jacobian:
+            return ((fk.site_positions(qe, sites) * 1000.0 - tgt) * sw).reshape(T, -1), None
+        x, jac = fk.site_jacobian(qe, sites)
+        jac = jac * 1000.0 * sw[..., None]  # (T, K, 3, nq)
+        for dep, drv, a, b, _, _ in couplings:  # chain rule through q_dep = (c - b q_drv) / a while unsaturated
+            free = ((qe[:, dep] > lo[dep]) & (qe[:, dep] < hi[dep])).to(jac.dtype)[:, None, None]
+            jac[..., drv] += free * (-b / a) * jac[..., dep]
+            jac[..., dep] = 0.0
+        return ((x * 1000.0 - tgt) * sw).reshape(T, -1), jac.reshape(T, -1, nq)
+
+    def neighbours(qp):
+        if T == 1:
+            return qp
+        return 0.5 * (torch.cat([qp[1:2], qp[:-1]]) + torch.cat([qp[1:], qp[-2:-1]]))
+
+    cost = torch.zeros(T, dtype=torch.float64)
+    for _ in tqdm.trange(iters, desc=f"IK {hand.name}", leave=False, disable=T * iters < 20_000):
+        r, jac = residual(q, jacobian=True)
+        mean = neighbours(q)
+        rs = ss * scale * (q - mean)
+        cost = (r**2).sum(1) + (rs**2).sum(1)
+        h = jac.transpose(1, 2) @ jac + torch.diag(smooth * scale**2)
+        g = (jac.transpose(1, 2) @ r[..., None])[..., 0] + ss * scale * rs
+        damp = lam * (torch.diag_embed(torch.diagonal(h, dim1=1, dim2=2)) + 1e-6 * eye)
+        q_new = project_qpos(hand, q - torch.linalg.solve(h + damp, g), couple=False)
+        r_new, _ = residual(q_new)
+        cost_new = (r_new**2).sum(1) + ((ss * scale * (q_new - mean)) ** 2).sum(1)
+        better = cost_new < cost
+        q = torch.where(better[:, None], q_new, q)
+        cost = torch.where(better, cost_new, cost)
+        lam = torch.where(better[:, None, None], lam / 3, lam * 4).clamp(1e-9, 1e6)
+    if not torch.isfinite(q).all():
+        raise RuntimeError(f"IK of hand {hand.name} diverged (non-finite joint values)")
+    return project_qpos(hand, q).numpy(), float(cost.mean())
 
 
 def _rest_pose(hand: Hand, n: int) -> np.ndarray:
@@ -1366,7 +1420,7 @@ def _rest_pose(hand: Hand, n: int) -> np.ndarray:
     return np.repeat(q[None], n, axis=0)
 
 
-def fit_human_hand(keypoints, iters: int = 300, smooth: float = 0.1, lr: float = 0.05) -> tuple[Hand, np.ndarray, dict]:
+def fit_human_hand(keypoints, iters: int = 25, smooth: float = 0.1) -> tuple[Hand, np.ndarray, dict]:
     """The seed's 'dynamic MANO' step without MANO: the human hand scaled to the clip (human_hand_params), then IK of
     all 21 keypoints over all frames at once (joint limits, temporal smoothness). Returns (hand, q (T, nq), info)
     with the keypoint error after fitting (mm, mean and max) and the fit's frames per second."""
@@ -1378,7 +1432,7 @@ def fit_human_hand(keypoints, iters: int = 300, smooth: float = 0.1, lr: float =
     # the palm is rigid and its keypoints are the root frame's: the root starts from the observed palm pose
     q0[:, :6] = _root_init(hand, fk, q0[0], [HUMAN_KEYPOINT_SITES[i] for i in (0, 1, 5, 9, 13, 17)],
                            kp[:, [0, 1, 5, 9, 13, 17]])
-    q, loss = _track_sites(hand, fk, q0, HUMAN_KEYPOINT_SITES, kp, np.ones(21), iters, smooth, lr)
+    q, loss = _track_sites(hand, fk, q0, HUMAN_KEYPOINT_SITES, kp, np.ones(21), iters, smooth)
     wall = time.perf_counter() - t0
     err = np.linalg.norm(fk.site_positions(torch.as_tensor(q), HUMAN_KEYPOINT_SITES).numpy() - kp, axis=-1) * 1000
     # a right hand's fingers curl toward -z of its palm frame; mostly +z means mirrored (left-hand) keypoints
@@ -1406,8 +1460,8 @@ def _jerk(x: np.ndarray, fps: float) -> float:
     return float(np.linalg.norm(np.diff(x, n=3, axis=0) * fps**3, axis=-1).mean())
 
 
-def retarget(hand: Hand, human_keypoints, iters: int = 300, smooth: float = 0.1, lr: float = 0.05,
-             fps: float = 30.0) -> tuple[np.ndarray, dict]:
+def retarget(hand: Hand, human_keypoints, iters: int = 25, smooth: float = 0.1, fps: float = 30.0
+             ) -> tuple[np.ndarray, dict]:
     """Kinematic retargeting with the seed's sparse correspondences (A.3): the hand's keypoint sites (fingertips it
     has + 3 wrist points) track the human keypoints they match, all frames at once, joint limits and couplings held
     by projection (zero violations), temporally smooth. Returns q (T, nq) and info: fingertip and wrist errors (mm),
@@ -1421,7 +1475,7 @@ def retarget(hand: Hand, human_keypoints, iters: int = 300, smooth: float = 0.1,
     wrist = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_wrist")]
     q0[:, :6] = _root_init(hand, fk, q0[0], [hand.keypoint_sites[i] for i in wrist], target[:, wrist])
     q, loss = _track_sites(hand, fk, q0, hand.keypoint_sites, target, np.ones(len(hand.keypoint_sites)), iters,
-                           smooth, lr)
+                           smooth)
     wall = time.perf_counter() - t0
     x = fk.site_positions(torch.as_tensor(q), hand.keypoint_sites).numpy()
     err = np.linalg.norm(x - target, axis=-1) * 1000
@@ -1449,6 +1503,189 @@ def retarget(hand: Hand, human_keypoints, iters: int = 300, smooth: float = 0.1,
 
 SYNTHETIC_TASKS = ("lift", "rotate", "slide", "place")
 SYNTHETIC_OBJECTS = ("box", "cylinder", "duck", "mug")
+
+# Synthetic clips of the license-free human hand (HANDS, `load_hand("human")`) grasping and moving an object in
+# MuJoCo: a scripted root trajectory and finger closure drive the hand's position actuators, the object is a free
+# body that moves only by contact and gravity, and the recording keeps the kinematics only (keypoints, surface
+# points, object pose) at SYNTH_FPS. Generated clips are cached as demo-v1 files under SYNTH_CACHE_DIR, keyed by
+# the arguments and a hash of this generator's settings.
+
+SYNTH_FPS = 30.0
+SYNTH_SUBSTEPS = 16  # physics steps per recorded frame (dt = 2.1 ms)
+SYNTH_OBJECT_MASS = 0.1  # kg
+SYNTH_OBJECT_SIZE = {"duck": 0.08, "mug": 0.06}  # largest horizontal extent after scaling, m
+SYNTH_HAND_POINTS = 256  # hand surface samples recorded per frame
+SYNTH_FRICTION = (1.0, 0.02, 1e-3)  # sliding, torsional, rolling
+SYNTH_IMPRATIO = 10.0
+# The grasp (hand frame: x toward the fingers, y toward the thumb side, z out of the back of the hand; the hand is
+# palm down at q = 0): the object's centre sits SYNTH_GRASP_CENTRE below the palm, between the thumb, which points
+# down and sweeps toward +x as its CMC abduction opens, and the fingertips, which sweep toward -x as they flex, so
+# the two squeeze the object antipodally along x. Closed targets lie beyond contact: the force-limited position
+# servos then press (finger and thumb torques are capped by the hand's forcerange).
+SYNTH_GRASP_CENTRE = (0.075, 0.0, -0.075)
+SYNTH_FINGERS_OPEN = (0.55, 0.45, 0.25)  # MCP flex, PIP, DIP (rad)
+SYNTH_FINGERS_CLOSED = (1.1, 1.05, 0.6)
+SYNTH_THUMB_OPEN = {"thumb_cmc_abd": 0.9, "thumb_cmc_flex": 0.6, "thumb_mcp_flex": 0.3, "thumb_ip": 0.3}
+SYNTH_THUMB_CLOSED = {"thumb_cmc_abd": -0.3, "thumb_cmc_flex": 0.6, "thumb_mcp_flex": 0.3, "thumb_ip": 0.3}
+# Task scripts: keyframes (time s, dx, dy, dz of the grasp centre from the object's start in m, yaw about world z in
+# deg, finger closure 0..1); in between, smoothstep interpolation. The hand starts open, 9 cm to the side (-y).
+_APPROACH = [(0.0, 0, -0.09, 0, 0, 0), (0.5, 0, 0, 0, 0, 0), (0.9, 0, 0, 0, 0, 1), (1.1, 0, 0, 0, 0, 1)]
+SYNTH_SCRIPTS = {
+    "lift": [*_APPROACH, (2.1, 0, 0, 0.10, 0, 1), (2.5, 0, 0, 0.10, 0, 1)],
+    "rotate": [*_APPROACH, (1.4, 0, 0, 0.02, 0, 1), (2.4, 0, 0, 0.02, 75, 1), (2.8, 0, 0, 0.02, 75, 1)],
+    "slide": [*_APPROACH[:3], (1.1, 0, 0, -0.002, 0, 1), (2.3, 0.12, 0, -0.002, 0, 1), (2.6, 0.12, 0, -0.002, 0, 1)],
+    "place": [*_APPROACH, (1.6, 0, 0, 0.06, 0, 1), (2.8, 0, 0.12, 0.06, 0, 1), (3.4, 0, 0.12, 0.002, 0, 1),
+              (3.9, 0, 0.12, 0.002, 0, 0), (4.2, 0, 0.12, 0.06, 0, 0)],
+}
+SYNTH_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "quasisim_transfer", "synthetic")
+
+
+def synthetic_object(obj: str) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of a synthetic object in its own frame: resting pose upright, origin at its bounding-box
+    centre. Meshes from pybullet_data are put in their most stable resting pose and scaled to SYNTH_OBJECT_SIZE."""
+    if obj == "box":
+        mesh = trimesh.creation.box((0.05, 0.05, 0.06))
+    elif obj == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=0.025, height=0.08, sections=32)
+    elif obj in ("duck", "mug"):
+        import pybullet_data  # the meshes ship inside the pybullet wheel
+
+        path = os.path.join(pybullet_data.getDataPath(), "duck.obj" if obj == "duck" else "objects/mug.obj")
+        mesh = trimesh.load(path, force="mesh")
+        poses, _ = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+        mesh.apply_transform(poses[0])
+        mesh.apply_scale(SYNTH_OBJECT_SIZE[obj] / mesh.extents[:2].max())
+    else:
+        raise InputError(f"synthetic object {obj!r} unknown (choose from {', '.join(SYNTHETIC_OBJECTS)})")
+    mesh.apply_translation(-mesh.bounds.mean(0))
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+
+
+def _smoothstep(u):
+    return u * u * (3 - 2 * u)
+
+
+def simulate_synthetic(task: str, obj: str, seed: int = 0, noise_mm: float = 0.0) -> tuple[Demo, dict]:
+    """Run the scripted grasp in MuJoCo; returns the demo and what the recording leaves out: per frame whether the
+    hand touches the object during that frame's physics steps and the object's lowest point, and the frame at which
+    the script starts to open the hand (T if it never does)."""
+    if task not in SYNTH_SCRIPTS:
+        raise InputError(f"synthetic task {task!r} unknown (choose from {', '.join(SYNTHETIC_TASKS)})")
+    vertices, faces = synthetic_object(obj)
+    hand = load_hand("human")
+    spec = hand_spec(hand)
+    spec.option.timestep = 1.0 / (SYNTH_FPS * SYNTH_SUBSTEPS)
+    # elliptic friction cones with a high impedance ratio: MuJoCo's recommended setting against grasp slip
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = SYNTH_IMPRATIO
+    spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
+                            friction=SYNTH_FRICTION)
+    spec.add_mesh(name="object_mesh", uservert=vertices.ravel().tolist(), userface=faces.ravel().tolist())
+    half = (vertices.max(0) - vertices.min(0)) / 2
+    body = spec.worldbody.add_body(name="object", pos=[0, 0, -vertices[:, 2].min()])
+    body.add_freejoint(name="object_free")
+    body.add_geom(name="object", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object_mesh", mass=SYNTH_OBJECT_MASS,
+                  friction=SYNTH_FRICTION, condim=6)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    nq_hand = len(hand.joint_names)
+    obj_adr = model.jnt_qposadr[model.joint("object_free").id]
+    obj_geom = model.geom("object").id
+    hand_geoms = np.nonzero(model.body_rootid[model.geom_bodyid] == model.body("palm").id)[0]
+    jid = {n: i for i, n in enumerate(hand.joint_names)}
+
+    centre_h = np.array(SYNTH_GRASP_CENTRE)
+    q_open, q_closed = np.zeros(nq_hand), np.zeros(nq_hand)
+    for joint in SYNTH_THUMB_OPEN:
+        q_open[jid[joint]], q_closed[jid[joint]] = SYNTH_THUMB_OPEN[joint], SYNTH_THUMB_CLOSED[joint]
+    for digit in DIGITS[1:]:
+        for k, joint in enumerate((f"{digit}_mcp_flex", f"{digit}_pip", f"{digit}_dip")):
+            q_open[jid[joint]], q_closed[jid[joint]] = SYNTH_FINGERS_OPEN[k], SYNTH_FINGERS_CLOSED[k]
+
+    keys = np.array(SYNTH_SCRIPTS[task], dtype=np.float64)
+    T = int(round(keys[-1, 0] * SYNTH_FPS)) + 1
+
+    def targets(t):
+        i = int(np.clip(np.searchsorted(keys[:, 0], t, side="right") - 1, 0, len(keys) - 2))
+        u = _smoothstep(np.clip((t - keys[i, 0]) / (keys[i + 1, 0] - keys[i, 0]), 0, 1))
+        k = keys[i] + u * (keys[i + 1] - keys[i])
+        yaw = np.radians(k[4])
+        rot = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        # the root moves so that the grasp centre follows the script (and yaws about it)
+        q = q_open + k[5] * (q_closed - q_open)
+        q[:6] = [*(np.array([0, 0, half[2]]) + k[1:4] - rot @ centre_h), 0, 0, yaw]
+        return q
+
+    q0 = targets(0.0)
+    data.qpos[:nq_hand] = q0
+    data.ctrl[:] = hand_ctrl(hand, q0)
+    mujoco.mj_forward(model, data)
+    surf_body, surf_local = sample_surface_points(hand, SYNTH_HAND_POINTS, seed=seed)
+    surf_body, surf_local = surf_body.numpy(), surf_local.numpy().astype(np.float64)
+    kp_sites = [model.site(s).id for s in HUMAN_KEYPOINT_SITES]
+    rec = {"kp": [], "pts": [], "pos": [], "quat": [], "contact": [], "low": []}
+    obj_local = vertices
+    for f in range(T):
+        if f:
+            data.ctrl[:] = hand_ctrl(hand, targets(f / SYNTH_FPS))
+            touching = False
+            for _ in range(SYNTH_SUBSTEPS):
+                mujoco.mj_step(model, data)
+                c = data.contact
+                g1, g2 = c.geom1[: data.ncon], c.geom2[: data.ncon]
+                touching |= bool(np.any((g1 == obj_geom) & np.isin(g2, hand_geoms))
+                                 | np.any((g2 == obj_geom) & np.isin(g1, hand_geoms)))
+            if not np.isfinite(data.qpos).all():
+                raise RuntimeError(f"synthetic {task}:{obj}: simulation diverged at frame {f}")
+        else:
+            touching = False
+        pos, quat = data.qpos[obj_adr:obj_adr + 3].copy(), data.qpos[obj_adr + 3:obj_adr + 7].copy()
+        rec["kp"].append(data.site_xpos[kp_sites].copy())
+        xmat = data.xmat[surf_body].reshape(-1, 3, 3)
+        rec["pts"].append(np.einsum("pij,pj->pi", xmat, surf_local) + data.xpos[surf_body])
+        rec["pos"].append(pos)
+        rec["quat"].append(quat / np.linalg.norm(quat))
+        rec["contact"].append(touching)
+        rec["low"].append(float((obj_local @ quat_to_mat_np(quat).T)[:, 2].min() + pos[2]))
+    kp, pts = np.stack(rec["kp"]), np.stack(rec["pts"])
+    if noise_mm > 0:
+        rng = np.random.default_rng(seed)
+        kp = kp + rng.normal(0, noise_mm / 1000, kp.shape)
+        pts = pts + rng.normal(0, noise_mm / 1000, pts.shape)
+    demo = Demo(fps=SYNTH_FPS, hand_keypoints=kp.astype(np.float32), hand_points=pts.astype(np.float32),
+                object_pos=np.stack(rec["pos"]).astype(np.float32),
+                object_quat=np.stack(rec["quat"]).astype(np.float32),
+                object_vertices=vertices.astype(np.float32), object_faces=faces.astype(np.int32),
+                source=f"synthetic:{task}:{obj} seed {seed} noise {noise_mm:g} mm (MuJoCo, human hand)",
+                path=f"synthetic:{task}:{obj}")
+    validate_demo(demo)
+    opening = np.nonzero(np.diff(keys[:, 5]) < 0)[0]
+    release = int(round(keys[opening[0], 0] * SYNTH_FPS)) if len(opening) else T
+    return demo, {"contact": np.array(rec["contact"]), "object_lowest_z": np.array(rec["low"]),
+                  "release_frame": release}
+
+
+def _synthetic_cache_key(task: str, obj: str, seed: int, noise_mm: float) -> str:
+    """Arguments + everything that shapes the clip (the generator's settings, the hand model, MuJoCo's version)."""
+    settings = {k: v for k, v in globals().items() if k.startswith("SYNTH_") and k != "SYNTH_CACHE_DIR"}
+    blob = json.dumps([task, obj, seed, float(noise_mm), repr(sorted(settings.items())), load_hand("human").spec_xml,
+                       mujoco.__version__])
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def synthetic_demo(task: str, obj: str, seed: int = 0, noise_mm: float = 0.0) -> Demo:
+    """A synthetic clip synthetic:TASK:OBJECT (SYNTHETIC_TASKS x SYNTHETIC_OBJECTS), generated once and cached."""
+    if task not in SYNTHETIC_TASKS or obj not in SYNTHETIC_OBJECTS:
+        raise InputError(f"synthetic:{task}:{obj}: unknown (tasks {', '.join(SYNTHETIC_TASKS)}; objects "
+                         f"{', '.join(SYNTHETIC_OBJECTS)})")
+    path = os.path.join(SYNTH_CACHE_DIR, f"{task}_{obj}_{_synthetic_cache_key(task, obj, seed, noise_mm)}.npz")
+    if os.path.isfile(path):
+        demo = _load_npz(path)
+    else:
+        demo, _ = simulate_synthetic(task, obj, seed, noise_mm)
+        save_demo(demo, path)
+    demo.path = f"synthetic:{task}:{obj}"
+    return demo
 
 
 # ==== METRICS ====
@@ -1692,7 +1929,7 @@ class _SDFLookup(torch.autograd.Function):
     def forward(ctx, p, table, origin, spacing, hi, strides, corners, bits):
         u = (p - origin) / spacing
         uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), hi)
-        i0 = uc.floor()
+        i0 = torch.minimum(uc.floor(), hi - 1)
         f = uc - i0
         corner = table[(i0.long() * strides).sum(-1, keepdim=True) + corners]  # (N, 8, 4)
         ff = torch.where(bits, f[:, None, :], 1 - f[:, None, :])  # (N, 8, 3) per-axis weight of each corner
@@ -1726,7 +1963,7 @@ class QuasiSim(torch.nn.Module):
     internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 2,
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,
                  table_z: float | None = None, table_row: dict | None = None, density: float = 400.0,
                  gravity: float = 9.81, sdf_spacing: float = 0.004, object_points: int = 128,
                  contact_smoothing: float = 5e-4, seed: int = 0, dtype: torch.dtype = torch.float64):
@@ -1747,7 +1984,7 @@ class QuasiSim(torch.nn.Module):
         corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ strides
         self.register_buffer("sdf_table", torch.tensor(vals.reshape(-1, 4), dtype=dtype))
         self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=dtype))
-        self.register_buffer("sdf_hi", torch.tensor(shape - 1 - 1e-6, dtype=dtype))
+        self.register_buffer("sdf_hi", torch.tensor(shape - 1, dtype=dtype))
         self.register_buffer("sdf_strides", torch.tensor(strides))
         self.register_buffer("sdf_corners", torch.tensor(corners))
         self.register_buffer("sdf_bits", torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) > 0)
@@ -1768,6 +2005,7 @@ class QuasiSim(torch.nn.Module):
         self.register_buffer("down", torch.tensor([0.0, 0.0, -1.0], dtype=dtype))
         self.register_buffer("up_t", torch.zeros(len(hv), 3, dtype=dtype).index_fill_(1, torch.tensor([2]), 1.0))
         self.register_buffer("far_t", torch.ones(len(hv), dtype=dtype))
+        self._guess = None  # the last culled rollout's trajectory: where to look for contacts next time
         self.log_mass = torch.nn.Parameter(torch.tensor(np.log(mass), dtype=dtype))
         self.log_inertia = torch.nn.Parameter(torch.tensor(np.log(inertia), dtype=dtype))
         self.log_lin_damping = torch.nn.Parameter(torch.tensor(np.log(1e-3), dtype=dtype))
@@ -1805,7 +2043,8 @@ class QuasiSim(torch.nn.Module):
         return torch.relu(-d).reshape(points.shape[:-1])
 
     # ---- dynamics ----
-    def init_state(self, pos: torch.Tensor, quat: torch.Tensor, vel=None, angvel=None, num_points: int = 0) -> dict:
+    def init_state(self, pos: torch.Tensor, quat: torch.Tensor, vel=None, angvel=None, num_points: int = 0,
+                   num_table: int | None = None) -> dict:
         """State from a mesh-frame pose and the mesh origin's linear / world angular velocity (default at rest)."""
         dt = self.sdf_table.dtype
         pos, quat = torch.as_tensor(pos, dtype=dt), torch.as_tensor(quat, dtype=dt)
@@ -1813,7 +2052,7 @@ class QuasiSim(torch.nn.Module):
         w = torch.zeros(3, dtype=dt) if angvel is None else torch.as_tensor(angvel, dtype=dt)
         r = quat_to_mat(quat) @ self.com_local
         v = torch.zeros(3, dtype=dt) if vel is None else torch.as_tensor(vel, dtype=dt) + torch.cross(w, r, dim=-1)
-        n = num_points + len(self.object_points)
+        n = num_points + (len(self.object_points) if num_table is None else num_table)
         return dict(x=pos + r, q=quat, vw=torch.cat([v, w]), s=torch.zeros(n, 3, dtype=dt),
                     sig=torch.ones(n, dtype=dt))
 
@@ -1821,49 +2060,55 @@ class QuasiSim(torch.nn.Module):
         """Mesh-frame pose (pos, quat) of a state."""
         return state["x"] - quat_to_mat(state["q"]) @ self.com_local, state["q"]
 
-    def _point_params(self, row: dict, num_points: int, share: int) -> tuple[torch.Tensor, ...]:
-        """Per-point (hand points, then table points) d_c, k_n, k_d, k_f, mu; hand stiffness shared out 1/share."""
+    def _point_params(self, row: dict, num_points: int, share: int, table_keep: torch.Tensor | None = None) -> dict:
+        """Per-contact constants for P hand points then the kept table points (all hull points by default):
+        d_c, k_n, k_d, k_f, mu, the softplus sharpness; the hand's stiffness is shared out 1/share, the table's
+        1/(number of hull points)."""
         dt = self.sdf_table.dtype
-        n_o = len(self.object_points)
+        obj = self.object_points if table_keep is None else self.object_points[table_keep]
+        n_all, n_o = len(self.object_points), len(obj)
         tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
-        out = []
+        out = dict(obj=obj, up=self.up_t[:n_o], far=self.far_t[:n_o])
         for name in ("d_c", "k_n", "k_d", "k_f", "mu"):
             hand = row[name] / share if name.startswith("k") else row[name]
-            table = (tab[name] / n_o if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
-            out.append(torch.cat([torch.full((num_points,), hand, dtype=dt), torch.full((n_o,), table, dtype=dt)]))
-        self.beta_pts = torch.cat([torch.full((num_points,), self.beta, dtype=dt), torch.full((n_o,), 1e5, dtype=dt)])
-        return tuple(out)
+            table = (tab[name] / n_all if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
+            out[name] = torch.cat([torch.full((num_points,), hand, dtype=dt), torch.full((n_o,), table, dtype=dt)])
+        out["beta"] = torch.cat([torch.full((num_points,), self.beta, dtype=dt), torch.full((n_o,), 1e5, dtype=dt)])
+        out["bdc"] = out["beta"] * out["d_c"]
+        out["kdt"] = self.dt * out["k_n"] + out["k_d"]
+        return out
 
-    def step(self, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor, params: tuple, S: dict,
+    def step(self, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor, params: dict, S: dict,
              wrench: torch.Tensor | None = None) -> dict:
-        """One substep. hand (P,3): hand points at the end of the substep, hand_vel (P,3) their velocity; params from
-        _point_params (for these P); S = self.S(). Linearly implicit in the object's velocity (v, w): the contact
-        forces at the end of the step, linearised, enter M' = M + dt (D + sum_i J_i^T (dt K_i + C_i) J_i)."""
-        dc, kn, kd, kf, mu = params
+        """One substep. hand (P,3): hand points at the end of the substep; hand_vel (P + table points, 3) their
+        velocity, zero-padded for the table points; params from _point_params (for these P); S from S_step().
+        Linearly implicit in the object's velocity (v, w): the contact forces at the end of the step, linearised,
+        enter M' = M + dt (D + sum_i J_i^T (dt K_i + C_i) J_i)."""
+        kn, kd, kf, mu, beta = params["k_n"], params["k_d"], params["k_f"], params["mu"], params["beta"]
         dt, x, q, vw = self.dt, state["x"], state["q"], state["vw"]
         R = ((q[:, None] * q[None]).reshape(16) @ self.q2r).reshape(3, 3)
         r_h = hand - x
         d_h, n_h = self.sdf_lookup(r_h @ R + self.com_local)
-        r_t = self.object_points @ R.T
+        r_t = params["obj"] @ R.T
         r = torch.cat([r_h, r_t])
-        u = torch.cat([n_h @ -R.T, self.up_t])  # direction of the push on the object
-        d_t = r_t[:, 2] + (x[2] - self.table_z) if self.table_z is not None else self.far_t
-        bpen = self.beta_pts * (dc - torch.cat([d_h, d_t]))
-        sp = torch.nn.functional.softplus(bpen) / self.beta_pts
+        u = torch.cat([n_h @ -R.T, params["up"]])  # direction of the push on the object
+        d_t = r_t[:, 2] + (x[2] - self.table_z) if self.table_z is not None else params["far"]
+        bpen = params["bdc"] - beta * torch.cat([d_h, d_t])
+        sp = torch.nn.functional.softplus(bpen) / beta
         act = torch.sigmoid(bpen)
-        vo = torch.cat([hand_vel, torch.zeros_like(r_t)])
+        vo = hand_vel
         vn_o = (vo * u).sum(-1, keepdim=True)
         s = state["s"]
         s_t = s - (s * u).sum(-1, keepdim=True) * u
         kfe = (state["sig"] * kf * act)[:, None]
         f0 = u * (kn * sp + kd * act * vn_o.squeeze(1))[:, None] - kfe * (s_t - dt * (vo - vn_o * u))
-        a = (dt * kn + kd) * act
         b = dt * kfe.squeeze(1)
         jac = torch.cat([self.eye3.expand(len(r), 3, 3), (r @ self.neg_skew).reshape(-1, 3, 3)], -1)  # v + w x r
         uj = (u[:, None] @ jac).squeeze(1)
         m, iw = S["mass"], (R * S["inertia_diag"]) @ R.T
         mass6 = torch.block_diag(m * self.eye3, iw)
-        lhs = mass6 + dt * (torch.einsum("n,nki,nkj->ij", b, jac, jac) + (uj.T * (a - b)) @ uj + S["damping6"])
+        lhs = mass6 + dt * (torch.einsum("n,nki,nkj->ij", b, jac, jac) + (uj.T * (params["kdt"] * act - b)) @ uj
+                            + S["damping6"])
         wo = vw[3:]
         ext = torch.cat([self.gravity * m * self.down, -torch.cross(wo, iw @ wo, dim=-1)])
         rhs = mass6 @ vw + dt * ((f0[:, None] @ jac).sum(0).squeeze(0) + ext)
@@ -1879,8 +2124,29 @@ class QuasiSim(torch.nn.Module):
         lim = (mu * fn)[:, None] + 1e-12
         ratio = lim * torch.tanh(ft / lim) / (ft + 1e-12)
         q1 = q + (0.5 * dt) * ((self.q2w @ q).reshape(4, 3) @ vw1[3:])
-        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1),
-                    d=d_h)
+        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1))
+
+    def S_step(self) -> dict:
+        """S as the step uses it (computed once per rollout)."""
+        S = self.S()
+        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
+        return S
+
+    def min_sdf(self, hand_points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        """Per hand point, a lower bound (nearest voxel minus one voxel diagonal) of the smallest signed distance a
+        step sees, frame t+1's point vs. the object at frame t: cheap enough to run on every point every rollout."""
+        with torch.no_grad():
+            local = self.object_frame(hand_points[1:].to(pos.dtype), pos[:-1], quat[:-1]).reshape(-1, 3)
+            u = (local - self.sdf_origin) / self.sdf["spacing"]
+            uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), self.sdf_hi)
+            d = self.sdf_table[(uc.round().long() * self.sdf_strides).sum(-1), 0] + (u - uc).norm(dim=-1) * self.sdf[
+                "spacing"]
+            return (d - 0.87 * self.sdf["spacing"]).reshape(len(pos) - 1, -1).amin(0)
+
+    def _table_near(self, pos: torch.Tensor, quat: torch.Tensor, margin: float) -> torch.Tensor:
+        with torch.no_grad():
+            z = (quat_to_mat(quat) @ (self.object_points + self.com_local).T)[:, 2] + pos[:, 2:]
+            return z.amin(0) < self.table_z + margin
 
     def rollout(self, hand_points: torch.Tensor, row: dict, pos0, quat0, vel0=None, angvel0=None,
                 wrench: torch.Tensor | None = None, cull: bool = True, share: int | None = None) -> dict:
@@ -1888,35 +2154,52 @@ class QuasiSim(torch.nn.Module):
 
         Frame 0 is the given state; frames t -> t+1 take `substeps` substeps with hand points linearly interpolated.
         wrench (T-1, 6): an extra world force / torque about the centre of mass per frame (residual physics).
-        cull: a no-grad pass first finds the points that ever come within d_c + 20 smoothing widths of the object;
-        only those enter the differentiable pass (the others' forces are < k e^-20: the result is the same).
+        cull (with autograd on): only hand points within d_c + 20 smoothing widths of the object, and hull points
+        within 1 cm of the table, enter the differentiable pass (the others' forces are < k e^-20, i.e. the result
+        is the same): chosen on the previous rollout's trajectory (or a no-grad pass), then checked on this one's
+        and the pass redone with more points if one was missed.
         share: the point count the stiffness is shared over (default P; the culled pass keeps the full P).
-        Returns pos (T,3), quat (T,4) of the mesh frame, min_sdf (P,) over the rollout, and the final state."""
+        Returns pos (T,3), quat (T,4) of the mesh frame, and the final state."""
         T, P = hand_points.shape[:2]
         hand_points = hand_points.to(self.sdf_table.dtype)
-        if cull and torch.is_grad_enabled():
-            with torch.no_grad():
-                min_sdf = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, cull=False)["min_sdf"]
-            keep = torch.nonzero(min_sdf < row["d_c"] + 20 / self.beta).squeeze(1)
-            out = self.rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, False, P)
-            out["min_sdf"] = min_sdf
+        if cull and torch.is_grad_enabled() and P:
+            margin, guess = row["d_c"] + 20 / self.beta, self._guess
+            if guess is None or len(guess[0]) != T:
+                with torch.no_grad():
+                    out = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, False, share)
+                guess = (out["pos"], out["quat"])
+            keep = torch.zeros(P, dtype=torch.bool)
+            tkeep = torch.zeros(len(self.object_points), dtype=torch.bool)
+            for _ in range(4):
+                need = self.min_sdf(hand_points, *guess) < margin
+                tneed = self._table_near(*guess, 0.01) if self.table_z is not None else tkeep
+                if keep.any() and not (need & ~keep).any() and not (tneed & ~tkeep).any():
+                    break
+                keep, tkeep = keep | need, tkeep | tneed
+                out = self._rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, share or P, tkeep)
+                guess = (out["pos"].detach(), out["quat"].detach())
+            self._guess = guess
+            out["points_simulated"] = int(keep.sum()) + int(tkeep.sum())
             return out
-        params = self._point_params(row, P, share or max(P, 1))
-        S = self.S()
-        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
-        state = self.init_state(pos0, quat0, vel0, angvel0, P)
+        return self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None)
+
+    def _rollout(self, hand_points, row, pos0, quat0, vel0, angvel0, wrench, share, table_keep) -> dict:
+        T, P = hand_points.shape[:2]
+        params = self._point_params(row, P, share, table_keep)
+        S = self.S_step()
+        n_o = len(params["obj"])
+        state = self.init_state(pos0, quat0, vel0, angvel0, P, n_o)
+        hv_all = torch.cat([(hand_points[1:] - hand_points[:-1]) * self.fps,
+                            torch.zeros(T - 1, n_o, 3, dtype=hand_points.dtype)], 1)
         poses = [self.pose(state)]
-        min_sdf = torch.full((P,), float("inf"), dtype=hand_points.dtype)
         for t in range(T - 1):
-            h0, h1 = hand_points[t], hand_points[t + 1]
-            hv = (h1 - h0) * self.fps
+            h0, h1, hv = hand_points[t], hand_points[t + 1], hv_all[t]
             for k in range(self.substeps):
                 hk = h1 if k == self.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / self.substeps)
                 state = self.step(state, hk, hv, params, S, None if wrench is None else wrench[t])
-                min_sdf = torch.minimum(min_sdf, state["d"].detach())
             poses.append(self.pose(state))
         pos, quat = zip(*poses, strict=True)
-        return dict(pos=torch.stack(pos), quat=torch.stack(quat), min_sdf=min_sdf, state=state)
+        return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state)
 
 
 def object_loss(pos: torch.Tensor, quat: torch.Tensor, ref_pos: torch.Tensor, ref_quat: torch.Tensor) -> torch.Tensor:

@@ -974,12 +974,13 @@ class CorrectedSim(torch.nn.Module):
         row = self.row if row is None else row
         T, P = hand_points.shape[:2]
         hand_points = hand_points.to(qs.sdf_table.dtype)
-        # QuasiSim.rollout's loop, with the residual wrench recomputed from the state at each frame (QuasiSim takes
-        # only a precomputed per-frame wrench)
-        params = qs._point_params(row, P, share or max(P, 1))
-        S = qs.S()
-        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
-        state = qs.init_state(pos0, quat0, vel0, angvel0, P)
+        # QuasiSim._rollout's loop, with the residual wrench recomputed from the state at each frame (QuasiSim takes
+        # only a precomputed per-frame wrench); test_corrected_sim_without_residual_is_quasisim keeps them in step
+        params = qs._point_params(row, P, share or max(P, 1), None)
+        S = qs.S_step()
+        n_o = len(params["obj"])
+        state = qs.init_state(pos0, quat0, vel0, angvel0, P, n_o)
+        pad = torch.zeros(n_o, 3, dtype=hand_points.dtype)
         poses, wrenches = [qs.pose(state)], []
         for t in range(T - 1):
             h0, h1 = hand_points[t], hand_points[t + 1]
@@ -988,9 +989,10 @@ class CorrectedSim(torch.nn.Module):
             if wrench is not None:
                 wr = wr + wrench[t]
             wrenches.append(wr)
+            hv_all = torch.cat([hv, pad])
             for k in range(qs.substeps):
                 hk = h1 if k == qs.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / qs.substeps)
-                state = qs.step(state, hk, hv, params, S, wr)
+                state = qs.step(state, hk, hv_all, params, S, wr if (use_residual or wrench is not None) else None)
             poses.append(qs.pose(state))
         pos, quat = zip(*poses, strict=True)
         return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state,
@@ -1231,15 +1233,24 @@ def exploration(ctrl: np.ndarray, n: int, std: float, scale: np.ndarray, rng) ->
     return base[None] + noise
 
 
-def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stride: int = 5) -> dict:
+def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stride: int = 5, S0: dict | None = None
+                         ) -> dict:
     """Held-out `length`-frame transitions: final object translation / rotation error of the analytic quasi
-    simulator alone and with the residual networks, and the seed's Fig. 7 shares of the predicted motion that come
-    from the residual (rotation angle, translation, mean vertex displacement)."""
+    simulator alone (its identified S; and transfer.pt's S0 when given) and with the residual networks, and the
+    seed's Fig. 7 shares of the predicted motion that come from the residual (rotation angle, translation, mean
+    vertex displacement) relative to the same simulator's analytic part."""
     rows = []
     verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
+    S_fit = {k: v.detach().clone() for k, v in st.qs.S().items()}
     with torch.no_grad():
         for s in states:
             for t0 in range(0, len(s) - length, stride):
+                extra = {}
+                if S0 is not None:
+                    st.qs.set_S(S0)
+                    _, t0a, r0a, _ = world_model_loss(st, s, t0, length, use_residual=False)
+                    st.qs.set_S(S_fit)
+                    extra = dict(trans_analytic_S0_cm=float(t0a[-1]), rot_analytic_S0_deg=float(r0a[-1]))
                 _, ta, ra, oa = world_model_loss(st, s, t0, length, use_residual=False)
                 _, tr, rr, orr = world_model_loss(st, s, t0, length, use_residual=True)
                 R0 = qt.quat_to_mat(orr["quat"][0])
@@ -1261,13 +1272,16 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
                                  rot_analytic_deg=float(ra[-1]), rot_residual_deg=float(rr[-1]),
                                  share_rot=angle(R_res) / max(angle(Rt), 1e-9),
                                  share_trans=float(t_res.norm() / tt_.norm().clamp(min=1e-12)),
-                                 share_points=p_res / max(p_tot, 1e-12)))
+                                 share_points=p_res / max(p_tot, 1e-12), **extra))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
     if rows:
         for kind in ("trans", "rot"):
             a, r = mean[f"{kind}_analytic_{'cm' if kind == 'trans' else 'deg'}"], \
                 mean[f"{kind}_residual_{'cm' if kind == 'trans' else 'deg'}"]
             mean[f"{kind}_error_cut"] = 1 - r / a if a > 0 else 0.0
+            if S0 is not None:
+                a0 = mean[f"{kind}_analytic_S0_{'cm' if kind == 'trans' else 'deg'}"]
+                mean[f"{kind}_error_cut_vs_S0"] = 1 - r / a0 if a0 > 0 else 0.0
     return {"mean": mean, "transitions": rows}
 
 
@@ -1438,6 +1452,7 @@ def main(args: Args) -> dict:
     replay_s = time.perf_counter() - t
     print(json.dumps({"before": before}), flush=True)
     st = build_stage3(transfer, hand, demo, sim, args)
+    S0 = {k: v.detach().clone() for k, v in st.qs.S().items()}
     t = time.perf_counter()
     res = run_stage3(st, args, writer)
     stage3_s = time.perf_counter() - t
@@ -1445,7 +1460,7 @@ def main(args: Args) -> dict:
     rng = np.random.default_rng(args.seed + 1)
     held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, ctrl_scale_of(sim.model), rng),
                    args.threads)
-    wm = evaluate_world_model(st, list(held), args.eval_length)
+    wm = evaluate_world_model(st, list(held), args.eval_length, S0=S0)
     plot_fig7(wm, os.path.join(out_dir, "fig7_residual_share.png"))
     for k, v in after.items():
         writer.add_scalar(f"replay_after/{k}", v, 0)

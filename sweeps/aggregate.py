@@ -30,7 +30,7 @@ class Args:
     out: str = "runs/bench_summary"
     """output prefix: OUT.md, OUT.json, OUT.png"""
     group_by: tuple[str, ...] = ("hand", "sim", "planner", "model", "set")
-    """row fields that define a group (set = real | synthetic)"""
+    """row fields that define a group (set = real | synthetic; config = the run name after PREFIX__CLIP__)"""
 
 
 def load_rows(patterns) -> list[dict]:
@@ -44,6 +44,10 @@ def load_rows(patterns) -> list[dict]:
                 lines = [ln for ln in f.read().splitlines() if ln.strip()]
             row = json.loads(lines[-1])
             row["run"] = os.path.basename(d.rstrip("/"))
+            # sweep run names are PREFIX__CLIP__CONFIG...: the clip and the configuration it ran
+            parts = row["run"].split("__")
+            row["clip"] = parts[1] if len(parts) > 2 else row["run"]
+            row["config"] = "__".join(parts[2:]) if len(parts) > 2 else "-"
             demo = str(row.get("demo", ""))
             row["set"] = "synthetic" if demo.startswith("synthetic:") else "real"
             row.setdefault("model", "-")
@@ -88,7 +92,7 @@ def fmt(v) -> str:
 
 
 def markdown(rows: list[dict], groups: list[dict], keys) -> str:
-    cols = ["run", "demo", "hand", "sim", "planner", "model", *METRICS, "replay_max_abs_err"]
+    cols = ["clip", "config", "hand", "sim", "planner", *METRICS, "replay_max_abs_err"]
     lines = ["## Per clip", "", "| " + " | ".join(cols) + " | stage wall-clock (s) |",
              "|" + "---|" * (len(cols) + 1)]
     for r in rows:

@@ -57,7 +57,6 @@ def exported_sim(hand, demo, q0, out_dir):
 def test_rollout_export_replays_exactly(hand, tmp_path):
     demo, ctrl = box_demo(), grasp_ctrl()
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
-    ref = mt.Reference.from_demo(demo, hand)
     traj = mt.run_rollout(sim, "open-loop", ctrl)
     assert traj.step_ctrl.shape == ((N - 1) * sim.steps_per_frame, sim.nu)
     assert traj.step_qpos.shape == ((N - 1) * sim.steps_per_frame + 1, sim.model.nq)
@@ -160,7 +159,7 @@ def test_gradient_mpc_moves_toward_the_reference(hand, tmp_path, model):
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
     ref = mt.Reference.from_demo(demo, hand)
     ref.keypoints = np.asarray(sim.keypoints())[None].repeat(n, 0) + [0.0, 0.02, 0.0]
-    args = mt.Args(transfer="x", planner="gradient", model=model, horizon=2, grad_steps=5, grad_lr=2e-3,
+    args = mt.Args(transfer="x", planner="gradient", model=model, grad_horizon=2, grad_steps=5, grad_lr=2e-3,
                    w_object=0.0, w_nominal=0.0, w_smooth=0.0, mpc_points=64, soften_samples=2)
     qm = mt.quasi_model(args, transfer_dict(hand, demo, ctrl), hand, demo, sim)
     assert len(qm.point_body) == 64 and (qm.soften > 0) == (model == "base-soften")

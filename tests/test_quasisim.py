@@ -126,10 +126,10 @@ def test_stiffest_stage_does_not_gain_energy():
     tilt = torch.tensor([math.cos(0.2), math.sin(0.2), 0.0, 0.0], dtype=torch.float64)
     T = 60
     sim_state = sim.init_state(pos + torch.tensor([0, 0, 0.05], dtype=torch.float64), tilt, num_points=1)
-    S = sim.S()
+    S = sim.S_step()
     S["damping6"] = torch.zeros(6, 6, dtype=torch.float64)
     params = sim._point_params(STIFF, 1, 1)
-    hand, hv = torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)
+    hand, hv = torch.ones(1, 3, dtype=torch.float64), torch.zeros(1 + len(sim.object_points), 3, dtype=torch.float64)
     m, inertia = S["mass"].item(), S["inertia_diag"].detach()
 
     def energy(s):

@@ -1,5 +1,6 @@
 """residual_train.py: target simulators (MuJoCo, PyBullet), honest physics, scene export, residual training."""
 
+import json
 import pathlib
 from types import SimpleNamespace
 
@@ -7,6 +8,7 @@ import mujoco
 import numpy as np
 import pybullet as pb
 import pytest
+import torch
 import trimesh
 
 import residual_train as rt
@@ -209,3 +211,109 @@ def test_bad_sim_name_is_input_error(hand, demo):
         rt.build_target_sim(hand, demo, "gazebo")
     with pytest.raises(rt.qt.InputError, match="unknown physics"):
         rt.build_target_sim(hand, demo, "mujoco", gravity=3)
+
+
+def push_transfer(hand, T=12):
+    """A transfer.pt-shaped dict: the hand's fingertips push a 5 x 5 x 8 cm box along +x (no H-sim run needed)."""
+    box = trimesh.creation.box([0.05, 0.05, 0.08])
+    q = np.zeros((T, len(hand.joint_names)))
+    q[:, 0] = -0.115 + 0.006 * np.arange(T)
+    q[:, 2] = 0.05
+    ox = 0.1 + np.maximum(0.0, q[:, 0] + 0.115)
+    qs = rt.qt.QuasiSim(box.vertices, box.faces, 30.0)
+    body, local = rt.qt.sample_surface_points(hand, 150)
+    demo = dict(hand_keypoints=np.zeros((T, 21, 3), np.float32),
+                object_pos=np.stack([ox, np.zeros(T), np.full(T, 0.05)], 1).astype(np.float32),
+                object_quat=np.tile([1.0, 0, 0, 0], (T, 1)).astype(np.float32),
+                object_vertices=box.vertices.astype(np.float32), object_faces=box.faces.astype(np.int32))
+    return dict(kind="transfer", version=1, args={}, demo_path="push", demo=demo, hand="eyesight", hand_params={},
+                fps=30.0, robot_qpos=torch.as_tensor(q), ctrl=torch.as_tensor(rt.qt.hand_ctrl(hand, q)),
+                S={k: v.detach() for k, v in qs.S().items()}, curriculum=[], hand_point_body=body,
+                hand_point_local=local)
+
+
+def push_stage3(hand, sim_name="mujoco", **kw):
+    tr = push_transfer(hand)
+    demo = rt.demo_of(tr, "push")
+    sim = rt.build_target_sim(hand, demo, sim_name, q0=tr["robot_qpos"][0].numpy(),
+                              object_mass=float(tr["S"]["mass"]))
+    args = rt.Args(**kw)
+    return tr, rt.build_stage3(tr, hand, demo, sim, args), args
+
+
+def test_residual_fit_reduces_world_model_loss(hand):
+    """On a small buffer the residual networks (zero at start = analytic quasi sim) must lower the tracking loss
+    of the buffer's own windows."""
+    torch.manual_seed(0)
+    tr, st, args = push_stage3(hand, lr=3e-3, lr_S=0.0)
+    ctrls = rt.exploration(tr["ctrl"].numpy(), 2, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
+    buf = rt.ReplayBuffer(64)
+    buf.add(rt.collect(st.sim, ctrls), ctrls)
+    assert len(buf) == 22 and buf.states[0].shape == (12, st.sim.nq_hand + 13)
+
+    def total():
+        with torch.no_grad():
+            return sum(float(rt.world_model_loss(st, s, 0, 8)[0]) for s in buf.states)
+
+    before = total()
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-3)
+    rt.fit_world_model(st, buf, opt, 12, 8, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
+    assert total() < 0.9 * before
+
+
+def test_collect_matches_sequential_stepping(hand):
+    """mujoco.rollout (threads) gives the same frames as step_frame one after another."""
+    tr, st, _ = push_stage3(hand)
+    ctrls = rt.exploration(tr["ctrl"].numpy(), 2, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
+    par = rt.collect(st.sim, ctrls, threads=2)
+    st.sim.reset()
+    seq = [rt._frame_state(st.sim)]
+    for u in ctrls[1]:
+        st.sim.step_frame(u)
+        seq.append(rt._frame_state(st.sim))
+    np.testing.assert_allclose(par[1], np.array(seq), atol=1e-9)
+
+
+def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.save(push_transfer(hand), tmp_path / "transfer.pt")
+    args = rt.Args(transfer=str(tmp_path / "transfer.pt"), run_name="r", iterations=1, rollouts_per_iter=2,
+                   fit_steps=2, ct_steps=2, ctrl_steps=1, eval_rollouts=1, eval_length=5)
+    out = rt.main(args)
+    ck = torch.load(tmp_path / "runs" / "r" / "residual.pt", weights_only=True)
+    assert ck["kind"] == "residual" and ck["version"] == 1 and ck["sim"] == "mujoco"
+    assert ck["ctrl"].shape == (12, 15) and torch.isfinite(ck["ctrl"]).all()
+    for k in ("networks", "control_transform", "S", "log", "args", "transfer"):
+        assert k in ck
+    assert "rot_err_deg" in out and "before" in out and "world_model" in out
+    last = json.loads((tmp_path / "runs" / "r" / "result.json").read_text())
+    assert last["rot_err_deg"] == out["rot_err_deg"]
+    cs = rt.load_corrected_sim(str(tmp_path / "runs" / "r" / "residual.pt"))
+    pts = torch.zeros(3, 5, 3, dtype=torch.float64) + torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
+    roll = cs.rollout(pts, None, torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
+    assert roll["pos"].shape == (3, 3) and torch.isfinite(roll["pos"]).all()
+
+
+def test_bad_transfer_is_input_error(tmp_path):
+    bad = tmp_path / "x.pt"
+    torch.save({"kind": "mpc"}, bad)
+    with pytest.raises(rt.qt.InputError, match="not a transfer.pt"):
+        rt.load_transfer(str(bad))
+    with pytest.raises(rt.qt.InputError, match="not found"):
+        rt.load_transfer(str(tmp_path / "missing.pt"))
+
+
+def test_corrected_sim_without_residual_is_quasisim(hand):
+    """CorrectedSim repeats QuasiSim's rollout loop (to add a state-dependent wrench each frame): without the
+    residual it must give QuasiSim.rollout's trajectory."""
+    tr, st, _ = push_stage3(hand)
+    q = torch.as_tensor(tr["robot_qpos"], dtype=torch.float64)
+    pts = st.fk.transform_points(q, st.point_body, st.point_local)
+    pos0 = torch.as_tensor(tr["demo"]["object_pos"][0], dtype=torch.float64)
+    quat0 = torch.as_tensor(tr["demo"]["object_quat"][0], dtype=torch.float64)
+    with torch.no_grad():
+        ref = st.qs.rollout(pts, st.row, pos0, quat0, cull=False)
+        ours = st.corrected.rollout(pts, st.row, pos0, quat0, use_residual=False)
+    assert float((ref["pos"][-1] - ref["pos"][0]).norm()) > 0.01  # the push moves the box in the quasi sim too
+    torch.testing.assert_close(ours["pos"], ref["pos"])
+    torch.testing.assert_close(ours["quat"], ref["quat"])
