@@ -17,7 +17,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import mujoco
@@ -67,11 +67,11 @@ class Args:
     """look-ahead q of the sampling planner, in frames"""
     w_object: float = 1.0
     """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
-    w_keypoint: float = 0.1
+    w_keypoint: float = 0.02
     """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame"""
     w_smooth: float = 0.01
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
-    w_nominal: float = 0.01
+    w_nominal: float = 0.001
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
 
     # ---- gradient planner ----
@@ -95,11 +95,11 @@ class Args:
     """MPPI iterations per frame"""
     temperature: float = 0.1
     """MPPI temperature as a fraction of the spread of the samples' costs (0 = keep the best sample)"""
-    noise_root_pos: float = 0.002
+    noise_root_pos: float = 0.01
     """sampling noise std of the hand's root position targets (m)"""
-    noise_root_rot: float = 0.02
+    noise_root_rot: float = 0.05
     """sampling noise std of the hand's root rotation targets (rad)"""
-    noise_finger: float = 0.02
+    noise_finger: float = 0.1
     """sampling noise std of the finger joint targets, as a fraction of each actuator's control range"""
     threads: int = 0
     """threads for mujoco.rollout (0: all cores)"""
@@ -145,7 +145,7 @@ def nominal_controls(transfer: dict, residual: dict | None, paths: tuple[str, st
     return ctrl
 
 
-def nominal_qpos(transfer: dict, residual: dict | None, hand, nominal_ctrl: np.ndarray) -> np.ndarray:
+def nominal_qpos(transfer: dict, residual: dict | None) -> np.ndarray:
     """The planned hand trajectory (T, nq) the gradient planner perturbs: residual.pt's q_plan when it has one,
     else transfer.pt's robot_qpos."""
     if residual is not None and "q_plan" in residual:
@@ -154,12 +154,6 @@ def nominal_qpos(transfer: dict, residual: dict | None, hand, nominal_ctrl: np.n
 
 
 # ==== TRACKING ERRORS ====
-
-
-def quat_angle_deg(q_ref: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """Angle of q_ref^-1 q in degrees, batched over leading dims (w x y z, sign-invariant)."""
-    dot = np.abs(np.sum(q_ref * q, axis=-1)) / (np.linalg.norm(q_ref, axis=-1) * np.linalg.norm(q, axis=-1))
-    return np.degrees(2.0 * np.arccos(np.clip(dot, 0.0, 1.0)))
 
 
 @dataclass
@@ -179,7 +173,7 @@ class Reference:
 def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoints, args: Args) -> np.ndarray:
     """Dimensionless object + keypoint tracking cost summed over look-ahead frames; leading dims are samples."""
     trans_cm = 100.0 * np.linalg.norm(obj_pos - ref.object_pos[frames], axis=-1)
-    rot_deg = quat_angle_deg(ref.object_quat[frames], obj_quat)
+    rot_deg = qt.rotation_error_deg(ref.object_quat[frames], obj_quat)
     kp_cm = 100.0 * np.linalg.norm(keypoints - ref.keypoints[frames], axis=-1).mean(-1)
     per_frame = args.w_object * ((trans_cm / 2.0) ** 2 + (rot_deg / 10.0) ** 2) + args.w_keypoint * (kp_cm / 3.0) ** 2
     return per_frame.sum(-1)
@@ -695,6 +689,8 @@ def main(args: Args) -> dict:
     residual = load_checkpoint(args.residual, "residual") if args.residual else None
     if residual is not None and residual.get("sim") not in (None, args.sim):
         raise InputError(f"{args.residual}: fitted to sim {residual.get('sim')!r}, not --sim {args.sim}")
+    if args.planner == "gradient" and args.model == "residual" and not args.residual:
+        raise InputError("--planner gradient --model residual needs --residual (or use --model base)")
     if args.planner == "sampling" and args.sim != "mujoco":
         raise InputError("--planner sampling rolls out copies of the target MuJoCo: use it with --sim mujoco")
     demo = rt.demo_of(transfer, args.transfer)
@@ -724,7 +720,7 @@ def main(args: Args) -> dict:
             planner = SamplingPlanner(sim, nominal, ref, hand, args)
         elif p == "gradient":
             planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim, residual), hand,
-                                      nominal_qpos(transfer, residual, hand, nominal), ref, args)
+                                      nominal_qpos(transfer, residual), ref, args)
         trajs[p] = run_rollout(sim, p, nominal, planner)
         metrics[p] = trajectory_metrics(demo, hand, trajs[p])
         if p == args.planner:

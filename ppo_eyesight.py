@@ -21,16 +21,18 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
-import gymnasium as gym
-import mujoco
-import numpy as np
-import torch
-import torch.nn as nn
-import tyro
-from mujoco import rollout
-from torch.distributions.normal import Normal
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering for --capture-video; before mujoco loads
+
+import gymnasium as gym  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import tyro  # noqa: E402
+from mujoco import rollout  # noqa: E402
+from torch.distributions.normal import Normal  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent
 HAND_XML = ROOT / "assets" / "eyesight_hand.xml"
@@ -195,7 +197,7 @@ VELOCITY_LIMIT = np.array([0.25, 0.25, 0.25] + [4.0] * 9)  # velocity controller
 VELOCITY_GAIN = np.array([60.0, 60.0, 60.0] + [0.2] * 9)  # velocity servo gains (N s/m, N m s/rad)
 
 
-def scene_xml(box_size: float, preset: str) -> str:
+def scene_xml(box_size: float, preset: str, lift_height: float = 0.08) -> str:
     """The lift scene: floor, a free block, the EyeSight hand attached palm-down above it, the target point."""
     p = PHYSICS[preset]
     bx, by = BLOCK_XY
@@ -208,7 +210,7 @@ def scene_xml(box_size: float, preset: str) -> str:
   <visual><global offwidth="640" offheight="480"/></visual>
   <worldbody>
     <light pos="0.1 -0.3 0.6" dir="0 0.4 -1"/>
-    <camera name="side" pos="0.07 -0.42 0.16" xyaxes="1 0 0 0 0.35 1"/>
+    <camera name="side" pos="0.07 -0.45 0.12" xyaxes="1 0 0 0 0.2 1"/>
     <frame pos="{PALM_START[0]} {PALM_START[1]} {PALM_START[2]}">
       <attach model="eyesight" body="palm" prefix="hand/"/>
     </frame>
@@ -217,7 +219,7 @@ def scene_xml(box_size: float, preset: str) -> str:
       <freejoint name="block"/>
       <geom name="block" type="box" size="{h} {h} {h}" density="500" rgba="0.8 0.3 0.2 1" {CONTACT}/>
     </body>
-    <site name="target" pos="{bx} {by} {h}" size="0.006" rgba="1 0 0 0.6" group="2"/>
+    <site name="target" pos="{bx} {by} {h + lift_height}" size="0.008" rgba="1 0 0 0.6" group="2"/>
   </worldbody>
   <sensor>
     <contact name="block_floor" geom1="block" geom2="floor" data="found"/>
@@ -233,9 +235,9 @@ HAND_JOINTS = ("root_x", "root_y", "root_z", "root_rx", "root_ry", "root_rz", "t
                "index_sway", "index_mcp", "index_pip", "middle_sway", "middle_mcp", "middle_pip")
 
 
-def build_model(box_size: float, preset: str, controller: str) -> mujoco.MjModel:
+def build_model(box_size: float, preset: str, controller: str, lift_height: float = 0.08) -> mujoco.MjModel:
     """Compile the scene; the palm's targets are limited to ROOT_RANGE; velocity control swaps in velocity servos."""
-    m = mujoco.MjModel.from_xml_string(scene_xml(box_size, preset))
+    m = mujoco.MjModel.from_xml_string(scene_xml(box_size, preset, lift_height))
     m.actuator_ctrlrange[:3] = ROOT_RANGE
     if controller == "velocity":
         for k, i in enumerate(CONTROLLED):
@@ -332,7 +334,7 @@ class LiftVec:
         """Models are cached per block side in whole millimetres (all have the same size signature)."""
         key = int(round(size * 1000))
         if key not in self.models:
-            self.models[key] = build_model(key / 1000, self.preset, self.controller)
+            self.models[key] = build_model(key / 1000, self.preset, self.controller, self.lift_height)
         return self.models[key]
 
     def close(self) -> None:
@@ -612,37 +614,48 @@ def load_checkpoint(path: str) -> dict:
 
 def evaluate(agent: Agent, obs_rms: RunningMeanStd, args: Args, episodes: int, seed: int,
              video_dir: pathlib.Path | None = None) -> dict:
-    """Deterministic policy (the mean action), frozen normalisation, the full randombox range if randombox is on."""
-    n = min(args.num_envs, episodes)
-    env = LiftVec(num_envs=n, seed=seed, **env_kwargs(args))
-    renderer = mujoco.Renderer(env.env_model[0], 480, 640) if video_dir is not None else None
-    frames: list[list[np.ndarray]] = [[] for _ in range(min(n, args.video_episodes))] if renderer else []
-    successes, returns, dists = [], [], []
-    obs = env.reset(seed=seed)
-    first_obs_norm = normalize_obs(obs, obs_rms)
-    for _ in range(-(-episodes // n)):
-        for _t in range(EPISODE_STEPS):
-            for i, f in enumerate(frames):
-                f.append(env.render_frames(renderer, i))
-            with torch.no_grad():
-                action = agent.actor_mean(torch.as_tensor(normalize_obs(obs, obs_rms))).numpy()
-            obs, _, _, _, info, _ = env.step(action)
-        successes += info["success"].tolist()
-        returns += info["episode_return"].tolist()
-        dists += info["distance"].tolist()
-        if frames:
-            import imageio.v2 as imageio
+    """The policy as trained (actions sampled with its std, as CleanRL evaluates) and the deterministic policy (the
+    mean action), with frozen normalisation, on the full randombox range if randombox is on. A fixed block makes
+    every deterministic episode the same trajectory, so its rate is 0 or 1 there."""
+    out = {}
+    for mode in ("stochastic", "deterministic"):
+        n = min(args.num_envs, episodes)
+        env = LiftVec(num_envs=n, seed=seed, **env_kwargs(args))
+        film = video_dir is not None and mode == "stochastic"
+        renderer = mujoco.Renderer(env.env_model[0], 480, 640) if film else None
+        frames: list[list[np.ndarray]] = [[] for _ in range(min(n, args.video_episodes))] if film else []
+        gen = torch.Generator().manual_seed(seed)
+        successes, returns, dists = [], [], []
+        obs = env.reset(seed=seed)
+        first_obs_norm = normalize_obs(obs, obs_rms)
+        for _ in range(-(-episodes // n)):
+            for _t in range(EPISODE_STEPS):
+                for i, f in enumerate(frames):
+                    f.append(env.render_frames(renderer, i))
+                with torch.no_grad():
+                    action = agent.actor_mean(torch.as_tensor(normalize_obs(obs, obs_rms)))
+                    if mode == "stochastic":
+                        action = action + agent.actor_logstd.exp() * torch.randn(action.shape, generator=gen)
+                obs, _, _, _, info, _ = env.step(action.numpy())
+            successes += info["success"].tolist()
+            returns += info["episode_return"].tolist()
+            dists += info["distance"].tolist()
+            if frames:
+                import imageio.v2 as imageio
 
-            video_dir.mkdir(parents=True, exist_ok=True)
-            for i, f in enumerate(frames):
-                imageio.mimsave(video_dir / f"eval_episode_{i}.mp4", f, fps=int(CONTROL_HZ))
-            frames = []
-    env.close()
-    if renderer is not None:
-        renderer.close()
-    return dict(success_rate=float(np.mean(successes[:episodes])), mean_return=float(np.mean(returns[:episodes])),
-                final_distance_mm=float(1000 * np.mean(dists[:episodes])), episodes=episodes,
-                first_obs_norm_mean=float(first_obs_norm.mean()))
+                video_dir.mkdir(parents=True, exist_ok=True)
+                for i, f in enumerate(frames):
+                    imageio.mimsave(video_dir / f"eval_episode_{i}.mp4", f, fps=int(CONTROL_HZ))
+                frames = []
+        env.close()
+        if renderer is not None:
+            renderer.close()
+        key = "" if mode == "stochastic" else "_deterministic"
+        out.update({f"success_rate{key}": float(np.mean(successes[:episodes])),
+                    f"mean_return{key}": float(np.mean(returns[:episodes])),
+                    f"final_distance_mm{key}": float(1000 * np.mean(dists[:episodes]))})
+    out.update(episodes=episodes, first_obs_norm_mean=float(first_obs_norm.mean()))
+    return out
 
 
 def run_eval(args: Args) -> dict:

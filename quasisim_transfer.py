@@ -64,6 +64,56 @@ class Args:
     """robot hand: shadow | eyesight | human"""
 
     # ---- simulator and curriculum (H-sim) ----
+    curriculum: str = "table4"
+    """physics curriculum preset: table4 (seed Table 4, 10 simulators) | table5 (Table 5, 7) | none (only the
+    stiffest simulator: no point-set stages, the ablation 'w/o curriculum')"""
+    curriculum_table: tuple[tuple[float, float, float, float, float, float], ...] | None = None
+    """the curriculum itself, overriding the preset: rows of (alpha, d_c [m], k_n [N/m], k_d [N s/m], k_f [N/m], mu);
+    stiffnesses are whole-hand values (each of P points gets 1/P); row 1 with alpha > 0 is the point-set stage"""
+    substeps: int = 1
+    """simulator substeps per demo frame (linearly implicit, so 1 is stable at the stiffest row)"""
+    sdf_spacing: float = 0.004
+    """object SDF grid spacing [m]"""
+    contact_smoothing: float = 5e-4
+    """width [m] of the softplus that switches hand contact on at d_c (gradients reach points that near)"""
+    object_density: float = 400.0
+    """kg/m^3 on the object's convex-hull volume: the initial mass of S (identified afterwards)"""
+    num_points: int = 1000
+    """robot hand surface points (the point set)"""
+    human_points: int = 1000
+    """human hand surface points (stage 1)"""
+    point_iters: int = 60
+    """control-optimisation iterations of each point-set stage (human, robot)"""
+    ctrl_iters: int = 40
+    """control-optimisation iterations per curriculum simulator (seed: 100)"""
+    s_iters: int = 15
+    """parameter-identification iterations per curriculum simulator, controls fixed (seed: 1000)"""
+    lr: float = 2e-3
+    """Adam learning rate of the controls (rad, m; seed: 5e-4, too slow for these iteration counts)"""
+    lr_actuation: float = 2e-2
+    """Adam learning rate of the per-point actuation of the point-set stages (offset = alpha * a, m)"""
+    lr_s: float = 2e-2
+    """Adam learning rate of log S during identification"""
+    patience: int = 10
+    """early stopping: iterations without a relative improvement of `tol` end an optimisation"""
+    tol: float = 1e-3
+    """early stopping: relative loss improvement that counts"""
+    w_obj: float = 1.0
+    """weight of the object tracking term (seed eq. 2)"""
+    w_hand: float = 1.0
+    """weight of the hand tracking term (seed eq. 3: keypoints [m]; point correspondences in stage 2)"""
+    w_smooth: float = 0.1
+    """weight of the controls' second differences (per frame^2, m / rad)"""
+    w_limit: float = 10.0
+    """weight of squared joint-range violations of the raw controls (projected into the ranges anyway)"""
+    w_pen: float = 10.0
+    """weight of the mean squared penetration depth [m] of hand points inside the object"""
+    w_act: float = 1.0
+    """weight of the squared per-point offsets alpha * a [m] (the point set stays near its hand)"""
+    resume: bool = True
+    """continue a run from runs/NAME/stages.pt (each finished stage is kept)"""
+    video: bool = True
+    """draw the final stage into runs/NAME/final.mp4"""
 
 
 # ==== DEMONSTRATIONS ====
@@ -353,8 +403,10 @@ def _load_npy_restricted(path: str):
         raise InputError(f"{path}: not a readable .npy file ({type(e).__name__}: {e})") from None
 
 
-def _rest_window(t: np.ndarray, tol: float = 0.01, min_frames: int = 5) -> slice:
-    """Frames from the start while the object stays within `tol` metres of where it started (it is resting)."""
+def _rest_window(t: np.ndarray, tol: float = 0.03, min_frames: int = 5) -> slice:
+    """Frames from the start while the object stays within `tol` metres of where it started (it is resting). The
+    tolerance is wide because video pose estimates jitter by 1-2 cm (DexMV); a longer window averages the resting
+    orientation better (gravity estimates from 12 vs 60 frames differ by ~15 deg on the DexMV clip)."""
     start = np.median(t[:min_frames], axis=0)
     moved = np.nonzero(np.linalg.norm(t - start, axis=-1) > tol)[0]
     return slice(0, max(int(moved[0]) if len(moved) else len(t), min_frames))
@@ -409,7 +461,9 @@ def support_frame(vertices, faces, R_obj, t_obj, hand_points, forward=(0.0, 0.0,
 def _object_demo(fps, kp, hand_points, R_obj, t_obj, vertices, faces, source, path, forward=(0.0, 0.0, 1.0)):
     """Move a clip from its source frame into the world frame of `support_frame` and make the Demo."""
     pts = kp if hand_points is None else hand_points
-    R_ws, o, _ = support_frame(vertices, faces, R_obj, t_obj, pts, forward)
+    R_ws, o, info = support_frame(vertices, faces, R_obj, t_obj, pts, forward)
+    source += (f"; world z = source ({', '.join(f'{u:.3f}' for u in info['up_in_source'])}), "
+               f"{100 * info['points_above_support']:.1f}% of points above the support")
 
     def to_world(p):
         return ((p - o) @ R_ws.T).astype(np.float32)
@@ -843,6 +897,10 @@ HUMAN_PALM = ((0.023, 0.024, -0.018), (0.087, 0.023, -0.006), (0.094, 0.0, 0.0),
               (0.071, -0.040, -0.006))  # keypoints 1 (thumb CMC), 5, 9, 13, 17 (MCPs)
 HUMAN_BONES = (0.036, 0.030, 0.030, 0.032, 0.022, 0.025, 0.035, 0.025, 0.025, 0.031, 0.025, 0.025, 0.022, 0.020,
                0.019)  # the 15 phalanx lengths, thumb 1-2, 2-3, 3-4, index 5-6, 6-7, 7-8, ..., little 19-20
+# thumb at q = 0: x along its metacarpal (DexMV's mean direction), z (the nail) toward the radial side; the roll about
+# the metacarpal was chosen by fit error on the DexMV and MediaPipe clips (scan of -90..90 deg: 1.07 vs 1.29 mm
+# mean on DexMV, fewest thumb joints at their limits)
+HUMAN_THUMB_FRAME = ((0.70, 0.50, -0.50), (-0.615, 0.784, -0.077))
 # joint limits (rad) like a real hand's; flexion is a positive rotation about the phalanx's y (toward the palm),
 # abduction about its z (toward the thumb side is positive)
 HUMAN_LIMITS = {
@@ -857,6 +915,7 @@ for _d in DIGITS[1:]:
 
 def _frame_from(x: np.ndarray, toward: np.ndarray) -> np.ndarray:
     """Rotation whose x axis is `x` and whose z axis is the part of `toward` orthogonal to x."""
+    x, toward = np.asarray(x, dtype=np.float64), np.asarray(toward, dtype=np.float64)
     x = x / np.linalg.norm(x)
     z = toward - x * (toward @ x)
     z = z / np.linalg.norm(z)
@@ -898,9 +957,7 @@ def _human_spec(palm, bones) -> mujoco.MjSpec:
     for f, digit in enumerate(DIGITS):
         base = 1 + 4 * f
         if digit == "thumb":
-            # rest direction along the metacarpal (DexMV's mean), the nail facing the index side and the back, so
-            # flexion curls the thumb across the palm toward the little finger
-            rot = _frame_from(np.array([0.70, 0.50, -0.50]), np.array([0.0, 0.7, 0.7]))
+            rot = _frame_from(*HUMAN_THUMB_FRAME)
             names = [("thumb_cmc_abd", "thumb_cmc_flex"), ("thumb_mcp_abd", "thumb_mcp_flex"), ("thumb_ip",)]
         else:
             rot = np.eye(3)
@@ -1882,8 +1939,8 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
     Unsigned distance: nearest of dense surface samples (cKDTree; error ~ spacing/8). Sign: next to the surface
     (within 1.5 voxels) from the nearest sample's face normal; elsewhere per connected region of the off-surface
     voxels by generalized winding numbers at up to 1,024 random voxels of the region, and at every voxel of a region
-    whose probes disagree (a hole joins inside and outside). Returns numpy arrays: values (nx,ny,nz) [m, negative inside],
-    grad (nx,ny,nz,3), origin (3,), spacing, build_s."""
+    whose probes disagree (a hole joins inside and outside). Returns numpy arrays: values (nx,ny,nz) [m, negative
+    inside], grad (nx,ny,nz,3), origin (3,), spacing, build_s."""
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
@@ -2231,6 +2288,337 @@ def identify_S(sim: QuasiSim, rollout, ref_pos: torch.Tensor, ref_quat: torch.Te
 
 
 # ==== TRANSFER STAGES ====
+# Seed C.3 on a laptop CPU: (1) the human hand fitted to the demo, its point set (alpha > 0) optimised to move the
+# object as the demo does; (2) the robot retargeted from keypoints, dense nearest-neighbour correspondences from the
+# human points, the robot point set optimised to follow them and move the object; (3) the articulated robot hand
+# (alpha = 0) through the rest of the curriculum, each simulator alternating identification of S (controls fixed) and
+# control optimisation (S fixed). Controls are the joint targets per frame; the hand follows them kinematically.
+
+TRANSFER_VERSION = 1
+
+
+def point_trajectory(fk: TorchFK, body: torch.Tensor, local: torch.Tensor, q: torch.Tensor,
+                     actuation: torch.Tensor | None = None, alpha: float = 0.0) -> torch.Tensor:
+    """World hand points (T, P, 3) for joints q (T, nq): attached to their bodies (FK) plus, in the relaxed point set,
+    the free offset alpha * a_i of each point's actuation (seed eq. 5 at quasi-static equilibrium)."""
+    pts = fk.transform_points(q, body, local.to(q.dtype))
+    return pts if actuation is None or alpha == 0 else pts + alpha * actuation
+
+
+def _second_diff(x: torch.Tensor) -> torch.Tensor:
+    return (x[2:] - 2 * x[1:-1] + x[:-2]).square().mean() if len(x) > 2 else x.sum() * 0
+
+
+def demo_velocity(demo: Demo) -> tuple[np.ndarray, np.ndarray]:
+    """Object linear and world angular velocity at frame 0 by finite differences (the rollout's initial state)."""
+    if demo.num_frames < 2:
+        return np.zeros(3), np.zeros(3)
+    v = (demo.object_pos[1] - demo.object_pos[0]) * demo.fps
+    q0, q1 = torch.as_tensor(demo.object_quat[:2], dtype=torch.float64)
+    dq = quat_mul(q1, q0 * torch.tensor([1.0, -1, -1, -1], dtype=torch.float64))
+    dq = dq * torch.sign(dq[0] + 1e-12)
+    return v.astype(np.float64), (2 * dq[1:] * demo.fps).numpy()
+
+
+def demo_sha256(demo: Demo) -> str:
+    """Hash of the demo-v1 arrays of the window (what the run tracked; a folder source has no single file)."""
+    h = hashlib.sha256()
+    for name in ("hand_keypoints", "hand_points", "object_pos", "object_quat", "object_vertices", "object_faces"):
+        x = getattr(demo, name)
+        if x is not None:
+            h.update(name.encode() + np.ascontiguousarray(x).tobytes())
+    return h.hexdigest()
+
+
+def optimise(groups: list[dict], closure, iters: int, patience: int, tol: float, desc: str, writer=None,
+             tag: str = "") -> dict:
+    """Adam over param groups on closure() -> (loss, dict of logged terms); keeps the best iterate, stops early
+    after `patience` iterations without a relative improvement `tol`; a non-finite loss stops the run."""
+    from tqdm import tqdm
+
+    params = [p for g in groups for p in g["params"]]
+    opt = torch.optim.Adam(groups)
+    best, best_vals, since, log = float("inf"), [p.detach().clone() for p in params], 0, []
+    bar = tqdm(range(iters), desc=desc, leave=False, file=sys.stderr, disable=iters == 0)
+    for it in bar:
+        loss, terms = closure()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"{desc}: loss became {loss.item()} at iteration {it} (the simulation diverged)")
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        val = loss.item()
+        log.append(val)
+        if writer is not None:
+            writer.add_scalar(f"{tag}/loss", val, it)
+            for k, v in terms.items():
+                writer.add_scalar(f"{tag}/{k}", v, it)
+        bar.set_postfix(loss=f"{val:.4g}")
+        if val < best * (1 - tol):
+            best, since = val, 0
+            best_vals = [p.detach().clone() for p in params]
+        else:
+            since += 1
+            if since >= patience:
+                break
+    with torch.no_grad():
+        for p, v in zip(params, best_vals, strict=True):
+            p.copy_(v)
+    return dict(iters=len(log), loss_first=log[0] if log else None, loss_best=best if log else None)
+
+
+class TransferProblem:
+    """Everything one clip's transfer optimises against: the demo as tensors, the simulator, the loss terms."""
+
+    def __init__(self, args: Args, demo: Demo):
+        if not demo.has_object:
+            raise InputError(f"--demo {args.demo}: the clip has no object: nothing to transfer")
+        if demo.num_frames < 3:
+            raise InputError(f"--demo {args.demo}: needs at least 3 frames, the window has {demo.num_frames}")
+        self.args, self.demo, self.T = args, demo, demo.num_frames
+        self.rows = curriculum_rows(args.curriculum, args.curriculum_table)
+        R0 = quat_to_mat_np(demo.object_quat[0])
+        self.table_z = float((demo.object_vertices @ R0.T + demo.object_pos[0])[:, 2].min())
+        self.sim = QuasiSim(demo.object_vertices, demo.object_faces, fps=demo.fps, substeps=args.substeps,
+                            table_z=self.table_z, table_row=self.rows[-1], density=args.object_density,
+                            sdf_spacing=args.sdf_spacing, contact_smoothing=args.contact_smoothing, seed=args.seed)
+        f64 = torch.float64
+        self.ref_pos = torch.as_tensor(demo.object_pos, dtype=f64)
+        self.ref_quat = torch.as_tensor(demo.object_quat, dtype=f64)
+        self.ref_kp = torch.as_tensor(demo.hand_keypoints, dtype=f64)
+        self.vel0, self.angvel0 = demo_velocity(demo)
+
+    def simulate(self, pts: torch.Tensor, row: dict) -> dict:
+        return self.sim.rollout(pts, row, self.ref_pos[0], self.ref_quat[0], self.vel0, self.angvel0)
+
+    def losses(self, hand: Hand, fk: TorchFK, body, local, q_raw, act, row: dict, target: str, corr=None,
+               human_pts=None) -> tuple[torch.Tensor, dict, dict]:
+        """Seed eq. 1 (w_obj eq. 2 + w_hand eq. 3) plus smoothness, joint limits, penetration and point offsets.
+        target: 'keypoints' (eq. 3 on the hand's keypoint sites; all 21 for the human hand) or 'points' (stage 2:
+        mean distance of each human point to its corresponding robot point)."""
+        a = self.args
+        q = project_qpos(hand, q_raw)
+        pts = point_trajectory(fk, body, local, q, act, row["alpha"])
+        out = self.simulate(pts, row)
+        terms = dict(obj=object_loss(out["pos"], out["quat"], self.ref_pos, self.ref_quat))
+        if target == "points":
+            terms["hand"] = (pts[:, corr] - human_pts).norm(dim=-1).mean()
+        else:
+            sites, idx = self.keypoint_sites(hand)
+            terms["hand"] = (fk.site_positions(q, sites) - self.ref_kp[:, idx]).norm(dim=-1).mean()
+        lo = torch.as_tensor(hand.joint_range[:, 0], dtype=q_raw.dtype)
+        hi = torch.as_tensor(hand.joint_range[:, 1], dtype=q_raw.dtype)
+        terms["limit"] = (torch.relu(q_raw - hi) + torch.relu(lo - q_raw)).square().sum(-1).mean()
+        terms["smooth"] = _second_diff(q_raw) + (_second_diff(row["alpha"] * act) if act is not None else 0.0)
+        depth = self.sim.penetration(pts, out["pos"].detach(), out["quat"].detach())
+        terms["pen"] = depth.square().mean()
+        terms["act"] = (row["alpha"] * act).square().sum(-1).mean() if act is not None else q_raw.sum() * 0
+        loss = (a.w_obj * terms["obj"] + a.w_hand * terms["hand"] + a.w_limit * terms["limit"]
+                + a.w_smooth * terms["smooth"] + a.w_pen * terms["pen"] + a.w_act * terms["act"])
+        return loss, {k: float(v) for k, v in terms.items()}, dict(out=out, pts=pts, q=q, depth=depth)
+
+    @staticmethod
+    def keypoint_sites(hand: Hand) -> tuple[list[str], np.ndarray]:
+        if hand.name == "human":
+            return list(HUMAN_KEYPOINT_SITES), np.arange(21)
+        return list(hand.keypoint_sites), np.asarray(hand.human_keypoint_index)
+
+    def metrics(self, hand: Hand, fk: TorchFK, q: torch.Tensor, pts: torch.Tensor, out: dict, depth) -> dict:
+        with torch.no_grad():
+            kp = fk.site_positions(q, list(hand.keypoint_sites)).numpy()
+        m = compute_metrics(self.demo, out["pos"].detach().numpy(), out["quat"].detach().numpy(), kp,
+                            hand.human_keypoint_index, pts.detach().numpy(),
+                            depth.detach().amax(1).numpy() * 1000.0)
+        m.pop("per_frame", None)
+        return m
+
+
+def correspondences(human_pts: torch.Tensor, robot_pts: torch.Tensor) -> torch.Tensor:
+    """Seed A.3: for each human point, the robot point nearest to it (distance averaged over the frames)."""
+    with torch.no_grad():
+        d = torch.zeros(human_pts.shape[1], robot_pts.shape[1], dtype=human_pts.dtype)
+        for t in range(len(human_pts)):
+            d += torch.cdist(human_pts[t], robot_pts[t].to(human_pts.dtype))
+        return d.argmin(1)
+
+
+def _save_atomic(obj: dict, path: str) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _S_plain(sim: QuasiSim) -> dict:
+    return {k: (v.detach().tolist() if v.dim() else float(v)) for k, v in sim.S().items()}
+
+
+def run_transfer(args: Args, demo: Demo) -> dict:
+    """Stages 1-2 of the pipeline for one clip and hand: writes runs/NAME/transfer.pt (DESIGN §9), stages.pt (resume),
+    args.json, TensorBoard events, transfer.json (= the printed last line) and final.mp4."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    t_start = time.time()
+    if args.hand not in HAND_NAMES:
+        raise InputError(f"--hand: unknown hand {args.hand!r} (choose from {', '.join(HAND_NAMES)})")
+    for name in ("substeps", "num_points", "human_points"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    torch.manual_seed(args.seed)
+    prob = TransferProblem(args, demo)
+    rows, sim, T = prob.rows, prob.sim, prob.T
+    run = args.run_name or f"quasisim_transfer__{os.path.basename(args.demo.rstrip('/'))}__{args.seed}__{int(t_start)}"
+    run_dir = os.path.join("runs", run)
+    os.makedirs(run_dir, exist_ok=True)
+    args_plain = json.loads(json.dumps(vars(args), default=list))
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(args_plain, f, sort_keys=True, indent=1)
+    print(json.dumps({"curriculum": rows, "table_z": prob.table_z, "sdf_build_s": round(sim.sdf["build_s"], 2)}),
+          file=sys.stderr)
+    stages_path = os.path.join(run_dir, "stages.pt")
+    sha = demo_sha256(demo)
+    saved = {}
+    if args.resume and os.path.exists(stages_path):
+        saved = torch.load(stages_path, weights_only=True)
+        if saved.get("demo_sha256") != sha or saved.get("args") != args_plain:
+            raise InputError(f"{stages_path}: made with other args or another demo window; pass --no-resume or "
+                             f"another --run-name")
+    state = dict(kind="transfer-stages", version=TRANSFER_VERSION, args=args_plain, demo_sha256=sha,
+                 done=list(saved.get("done", [])), stage=dict(saved.get("stage", {})), log=list(saved.get("log", [])))
+    writer = SummaryWriter(run_dir)
+    f64 = torch.float64
+    point_row = rows[0] if rows[0]["alpha"] > 0 else None
+
+    def finish(name, entry):
+        state["stage"][name] = entry
+        state["done"].append(name)
+        state["log"].append(dict(stage=name, **{k: v for k, v in entry.items() if k in ("opt", "ident", "row")},
+                                 metrics=entry["metrics"], S=entry["S"]))
+        for k, v in entry["metrics"].items():
+            writer.add_scalar(f"metrics/{k}", v, len(state["done"]))
+        _save_atomic(state, stages_path)
+        tqdm_write(f"[{name}] " + json.dumps({k: round(v, 3) for k, v in entry["metrics"].items()}))
+
+    def tqdm_write(msg):
+        print(msg, file=sys.stderr)
+
+    try:
+        # ---- stage 1: the human hand and its point set ----
+        human, q_h0, fit_info = fit_human_hand(demo.hand_keypoints)
+        fk_h = TorchFK(human)
+        body_h, local_h = sample_surface_points(human, args.human_points, seed=args.seed)
+        if "human" not in state["done"]:
+            q = torch.as_tensor(q_h0, dtype=f64).clone().requires_grad_(True)
+            act = torch.zeros(T, args.human_points, 3, dtype=f64, requires_grad=True)
+            opt_log = {}
+            if point_row is not None:
+                def closure():
+                    loss, terms, _ = prob.losses(human, fk_h, body_h, local_h, q, act, point_row, "keypoints")
+                    return loss, terms
+                opt_log = optimise([dict(params=[q], lr=args.lr), dict(params=[act], lr=args.lr_actuation)],
+                                   closure, args.point_iters, args.patience, args.tol, "stage 1 human point set",
+                                   writer, "1_human")
+            with torch.no_grad():
+                row = point_row or rows[-1]
+                _, _, res = prob.losses(human, fk_h, body_h, local_h, q, act, row, "keypoints")
+            finish("human", dict(q=q.detach(), act=act.detach(), points=res["pts"].detach(), opt=opt_log,
+                                 fit=fit_info["keypoint_err_mean_mm"], S=_S_plain(sim),
+                                 metrics=prob.metrics(human, fk_h, res["q"], res["pts"], res["out"], res["depth"])))
+        human_pts = state["stage"]["human"]["points"]
+
+        # ---- stage 2: the robot's point set ----
+        hand = load_hand(args.hand)
+        fk = TorchFK(hand)
+        body, local = sample_surface_points(hand, args.num_points, seed=args.seed)
+        if "robot_points" not in state["done"]:
+            q_r0, rt_info = retarget(hand, demo.hand_keypoints, fps=demo.fps)
+            q = torch.as_tensor(q_r0, dtype=f64).clone().requires_grad_(True)
+            act = torch.zeros(T, args.num_points, 3, dtype=f64, requires_grad=True)
+            with torch.no_grad():
+                corr = correspondences(human_pts, point_trajectory(fk, body, local, project_qpos(hand, q)))
+            opt_log = {}
+            if point_row is not None:
+                def closure():
+                    loss, terms, _ = prob.losses(hand, fk, body, local, q, act, point_row, "points", corr, human_pts)
+                    return loss, terms
+                opt_log = optimise([dict(params=[q], lr=args.lr), dict(params=[act], lr=args.lr_actuation)],
+                                   closure, args.point_iters, args.patience, args.tol, "stage 2 robot point set",
+                                   writer, "2_robot_points")
+            with torch.no_grad():
+                row = point_row or rows[-1]
+                _, _, res = prob.losses(hand, fk, body, local, q, act, row, "points", corr, human_pts)
+            finish("robot_points", dict(q=q.detach(), act=act.detach(), opt=opt_log, S=_S_plain(sim),
+                                        retarget_keypoint_err_mm=rt_info.get("keypoint_err_mean_mm"),
+                                        metrics=prob.metrics(hand, fk, res["q"], res["pts"], res["out"],
+                                                             res["depth"])))
+        # ---- stage 3: the articulated hand through the contact curriculum ----
+        q = state["stage"]["robot_points"]["q"].clone().requires_grad_(True)
+        first = 1 if point_row is not None else 0
+        for i in range(first, len(rows)):
+            name = f"curriculum_{i + 1:02d}"
+            row = rows[i]
+            if name in state["done"]:
+                q = state["stage"][name]["q"].clone().requires_grad_(True)
+                sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in state["stage"][name]["S"].items()})
+                continue
+            sim._guess = None
+            q_fixed = q.detach()
+
+            def s_closure(q_fixed=q_fixed, row=row):
+                loss, terms, _ = prob.losses(hand, fk, body, local, q_fixed, None, row, "keypoints")
+                return loss, terms
+            ident = optimise([dict(params=sim.S_parameters(), lr=args.lr_s)], s_closure, args.s_iters,
+                             args.patience, args.tol, f"stage 3.{i + 1} identify S", writer, f"3_{i + 1:02d}_S")
+
+            def closure(row=row, q=q):
+                loss, terms, _ = prob.losses(hand, fk, body, local, q, None, row, "keypoints")
+                return loss, terms
+            opt_log = optimise([dict(params=[q], lr=args.lr)], closure, args.ctrl_iters, args.patience, args.tol,
+                               f"stage 3.{i + 1} controls", writer, f"3_{i + 1:02d}_ctrl")
+            with torch.no_grad():
+                _, _, res = prob.losses(hand, fk, body, local, q, None, row, "keypoints")
+            finish(name, dict(q=q.detach().clone(), row=row, opt=opt_log, ident=ident, S=_S_plain(sim),
+                              metrics=prob.metrics(hand, fk, res["q"], res["pts"], res["out"], res["depth"]),
+                              object_pos=res["out"]["pos"].detach(), object_quat=res["out"]["quat"].detach()))
+    except FloatingPointError as e:
+        writer.close()
+        print(f"error: {e}; the finished stages are kept in {stages_path}", file=sys.stderr)
+        sys.exit(1)
+
+    # ---- outputs ----
+    final = state["done"][-1]
+    with torch.no_grad():
+        q_final = project_qpos(hand, state["stage"][final]["q"])
+        _, _, res = prob.losses(hand, fk, body, local, q_final, None, rows[-1], "keypoints")
+    wall = time.time() - t_start
+    metrics = {name: state["stage"][name]["metrics"] for name in state["done"]}
+    demo_arrays = {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in dict(
+        hand_keypoints=demo.hand_keypoints, hand_points=demo.hand_points, object_pos=demo.object_pos,
+        object_quat=demo.object_quat, object_vertices=demo.object_vertices, object_faces=demo.object_faces).items()
+        if v is not None}
+    demo_arrays.update(format=DEMO_FORMAT, fps=float(demo.fps), source=demo.source)
+    ckpt = dict(kind="transfer", version=TRANSFER_VERSION, args=args_plain, demo_path=args.demo, demo_sha256=sha,
+                demo=demo_arrays, frames=args.frames, hand=hand.name, hand_params=dict(hand.params),
+                fps=float(demo.fps),
+                robot_qpos=q_final.float(), ctrl=torch.as_tensor(hand_ctrl(hand, q_final)).float(),
+                object_pos=res["out"]["pos"].float(), object_quat=res["out"]["quat"].float(), S=sim.S(),
+                curriculum=rows, curriculum_log=state["log"], metrics=metrics, wall_s=wall,
+                hand_point_body=body, hand_point_local=local.float(),
+                sim=dict(table_z=prob.table_z, substeps=args.substeps, sdf_spacing=args.sdf_spacing,
+                         contact_smoothing=args.contact_smoothing))
+    ckpt["S"] = {k: v.detach().float() for k, v in ckpt["S"].items()}
+    _save_atomic(ckpt, os.path.join(run_dir, "transfer.pt"))
+    if args.video:
+        keep = np.random.default_rng(args.seed).choice(args.num_points, min(300, args.num_points), replace=False)
+        render_demo(demo, os.path.join(run_dir, "final.mp4"),
+                    robot_frames=dict(points=res["pts"][:, keep].numpy(), object_pos=res["out"]["pos"].numpy(),
+                                      object_quat=res["out"]["quat"].numpy()))
+    figures = dict(metrics[final], wall_s=wall, stages=metrics, run=run_dir, hand=hand.name,
+                   curriculum=args.curriculum, S=_S_plain(sim))
+    writer.close()
+    with open(os.path.join(run_dir, "transfer.json"), "w") as f:
+        json.dump(figures, f, sort_keys=True)
+    print(json.dumps(figures, sort_keys=True))
+    return figures
 
 
 # ==== PICTURES ====
@@ -2337,10 +2725,7 @@ def main(args: Args) -> dict:
         if args.render_demo:
             render_demo(demo, args.render_demo)
             return _print_json_line({"rendered": args.render_demo, "frames": demo.num_frames, "source": demo.source})
-        transfer = globals().get("run_transfer")  # H-sim's transfer path (stages 1-2), once it exists
-        if transfer is None:
-            raise NotImplementedError("transfer stages not built yet")
-        return transfer(args, demo)
+        return run_transfer(args, demo)
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

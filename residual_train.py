@@ -945,9 +945,13 @@ class ResidualPhysics(torch.nn.Module):
             if len(o_sel) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
         go_idx = o_sel[go_idx] if len(o_sel) else go_idx
         types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], 1)
-        pos = torch.cat([rh[gh_idx], ro[go_idx]], 1)
-        vel = torch.cat([vh[gh_idx], vo[go_idx]], 1)
-        nrm = torch.cat([zeros_h[gh_idx], no[go_idx]], 1)
+
+        def hand_part(a):  # no hand points at all (culled away): a masked-out placeholder region
+            return a[gh_idx] if len(a) else torch.zeros(*gh_idx.shape, 3, dtype=dt)
+
+        pos = torch.cat([hand_part(rh), ro[go_idx]], 1)
+        vel = torch.cat([hand_part(vh), vo[go_idx]], 1)
+        nrm = torch.cat([hand_part(zeros_h), no[go_idx]], 1)
         feats = torch.cat([self.embed(types), pos, vel, nrm], -1)
         gap = (x[2] + (ro @ R.T)[:, 2].min() - qs.table_z) if qs.table_z is not None else torch.zeros((), dtype=dt)
         extra = torch.cat([v @ R, w @ R, R[2] * -1.0, (gap / cfg.global_radius)[None]])[None]
@@ -1128,11 +1132,11 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
         loss, _, _, _ = world_model_loss(st, buf.states[i], t0, n)
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(st.corrected.residual.parameters(), 10.0)
+        torch.nn.utils.clip_grad_norm_(st.corrected.residual.parameters(), 1.0)  # bounds RAdam's SGD warm-up steps
         opt.step()
         if not torch.isfinite(loss):
             raise SimDiverged("world-model loss is not finite")
-        losses.append(float(loss))
+        losses.append(loss.item())
         writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
     return {"first": losses[0], "last": float(np.mean(losses[-max(1, steps // 10):]))}
 
@@ -1161,7 +1165,7 @@ def fit_control(st: Stage3, buf: ReplayBuffer, opt, steps: int, batch: int, rng,
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
         writer.add_scalar("fit/control_loss", losses[-1], step0 + k)
     return {"first": losses[0], "last": float(np.mean(losses[-max(1, steps // 10):]))}
 
@@ -1192,7 +1196,7 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
         opt.step()
         if not torch.isfinite(loss):
             raise SimDiverged("control optimisation loss is not finite")
-        losses.append(float(loss))
+        losses.append(loss.item())
         writer.add_scalar("ctrl/loss", losses[-1], step0 + k)
         writer.add_scalar("ctrl/rot_err_deg", float(rot_deg.mean()), step0 + k)
     return {"first": losses[0], "last": losses[-1], "rot_err_deg": float(rot_deg.mean()),
@@ -1328,28 +1332,32 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     q_plan = torch.nn.Parameter(st.q_init.clone())
     opt_q = torch.optim.Adam([q_plan], lr=args.ctrl_lr)
     timing = dict(collect_s=0.0, fit_residual_s=0.0, fit_control_s=0.0, optimise_controls_s=0.0)
+    cpu = dict(collect_cpu_s=0.0, fit_residual_cpu_s=0.0, fit_control_cpu_s=0.0, optimise_controls_cpu_s=0.0)
+
+    def clock(name, t, c):  # wall and this process's CPU time (the machine is shared: CPU time is the steadier)
+        timing[name + "_s"] += time.perf_counter() - t
+        cpu[name + "_cpu_s"] += time.process_time() - c
+        return time.perf_counter(), time.process_time()
+
     history = []
     obj_pos = torch.as_tensor(st.demo.object_pos, dtype=torch.float64)
     obj_quat = torch.as_tensor(st.demo.object_quat, dtype=torch.float64)
     for it in range(args.iterations):
         with torch.no_grad():
             ctrl = target_ctrl(st, qt.project_qpos(st.hand, q_plan), obj_pos, obj_quat).numpy()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         ctrls = exploration(ctrl, args.rollouts_per_iter, args.explore_std, scale, rng)
         buf.add(collect(sim, ctrls, args.threads), ctrls)
-        timing["collect_s"] += time.perf_counter() - t
-        t = time.perf_counter()
+        t, c = clock("collect", t, c)
         fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps)
-        timing["fit_residual_s"] += time.perf_counter() - t
-        t = time.perf_counter()
+        t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
-        timing["fit_control_s"] += time.perf_counter() - t
-        t = time.perf_counter()
+        t, c = clock("fit_control", t, c)
         opt = optimise_controls(st, q_plan, opt_q, args.ctrl_steps, args, writer, it * args.ctrl_steps) \
             if args.ctrl_steps > 0 else {}
         if opt:
             obj_pos, obj_quat = opt.pop("object_pos"), opt.pop("object_quat")
-        timing["optimise_controls_s"] += time.perf_counter() - t
+        clock("optimise_controls", t, c)
         row = dict(iteration=it, buffer=len(buf), world_model=fit, control=fitc, controls=opt)
         history.append(row)
         writer.add_scalar("loop/buffer", len(buf), it)
@@ -1357,7 +1365,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     with torch.no_grad():
         q_final = qt.project_qpos(st.hand, q_plan)
         ctrl = target_ctrl(st, q_final, obj_pos, obj_quat).numpy()
-    return dict(ctrl=ctrl, q_plan=q_final.numpy(), timing=timing, history=history, buffer=buf)
+    return dict(ctrl=ctrl, q_plan=q_final.numpy(), timing=dict(timing, **cpu), history=history, buffer=buf)
 
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
@@ -1453,9 +1461,9 @@ def main(args: Args) -> dict:
     print(json.dumps({"before": before}), flush=True)
     st = build_stage3(transfer, hand, demo, sim, args)
     S0 = {k: v.detach().clone() for k, v in st.qs.S().items()}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     res = run_stage3(st, args, writer)
-    stage3_s = time.perf_counter() - t
+    stage3_s, stage3_cpu_s = time.perf_counter() - t, time.process_time() - c
     after = replay_metrics(sim, demo, hand, res["ctrl"])
     rng = np.random.default_rng(args.seed + 1)
     held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, ctrl_scale_of(sim.model), rng),
@@ -1481,7 +1489,7 @@ def main(args: Args) -> dict:
               log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"]))
     _atomic_save(ck, os.path.join(out_dir, "residual.pt"))
     result = dict(after, before=before, world_model=wm["mean"],
-                  timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s),
+                  timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s, stage3_cpu_s=stage3_cpu_s),
                   wall_s=time.perf_counter() - t_start, run=out_dir)
     writer.close()
     with open(os.path.join(out_dir, "result.json"), "w") as f:

@@ -10,8 +10,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 [ -f .venv/bin/activate ] && . .venv/bin/activate
 STEPS="${STEPS:-3000000}" SEED="${SEED:-1}"
-# PPO settings of the benchmark (the script's defaults are the thesis's; these differ only where said):
-PPO="${PPO:-__PPO__}"
+# PPO settings of the benchmark. The script's defaults are the thesis's (2x512, 10 epochs, lr 1e-4, fixed log-std 0);
+# on 2 shared cores those make the update ~8x the cost of the physics, so the benchmark uses 2x256 and 5 epochs,
+# lr 3e-4 (still annealed), and a learnable log-std starting at -0.5 (std 0.6: with std 1 the random walk of the
+# delta targets keeps breaking the grasp). 16 envs x 64 steps = 1,024 transitions per update, as in the thesis.
+PPO="${PPO:---hidden 256 --update-epochs 5 --learning-rate 3e-4 --learn-logstd --init-logstd -0.5}"
 OBS=joint+control+box+force
 python ppo_eyesight.py --controller delta --obs $OBS --seed "$SEED" --total-timesteps "$STEPS" $PPO \
   --eval-episodes 200 --run-name "bench_ppo/fixed__$SEED" --exp-name bench_fixed | tail -n 1

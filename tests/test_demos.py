@@ -25,7 +25,7 @@ SOURCES = {"dexmv": "dexmv_relocate_mustard", "taco": "taco/20231104_017.pkl",
            "mediapipe": "mediapipe_hand/human_joint_right.pkl"}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _real(name: str) -> qt.Demo:
     return qt.load_demo(str(qt.pathlib.Path(ROOT).parent / "shared" / "data" / SOURCES[name]))
 
@@ -87,7 +87,7 @@ def test_real_clip_measurements():
     report = {}
     for name in ("dexmv", "taco", "mediapipe"):
         d = _real(name)
-        bones = np.median(qt.bone_lengths(d.hand_keypoints), 0) * 1000
+        bones = np.median(qt.bone_lengths(d.hand_keypoints), 0).astype(np.float64) * 1000
         row = {"frames": d.num_frames, "hand_length_cm": round(qt.hand_length(d.hand_keypoints) * 100, 1),
                "bone_median_mm": np.round(bones, 1).tolist()}
         assert 150 <= row["hand_length_cm"] * 10 <= 220, "an adult hand: wrist to middle tip 15-22 cm"
@@ -168,10 +168,10 @@ def _run_main(**kw):
 def test_cli_export_list_and_render(tmp_path):
     out = str(tmp_path / "w.npz")
     data = str(qt.pathlib.Path(ROOT).parent / "shared" / "data" / SOURCES["dexmv"])
-    r = subprocess.run([sys.executable, "quasisim_transfer.py", "--demo", data, "--frames", "60:80", "--export-demo",
-                        out], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout.strip().splitlines()[-1])["frames"] == 20
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        qt.main(qt.Args(demo=data, frames="60:80", export_demo=out))
+    assert json.loads(printed.getvalue().strip().splitlines()[-1])["frames"] == 20
     assert qt.load_demo(out).num_frames == 20
     r = subprocess.run([sys.executable, "quasisim_transfer.py", "--demo", str(tmp_path / "missing.npz")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
@@ -252,7 +252,8 @@ def corruptions(draw):
         a[draw(st.sampled_from(["joints", "object_scale", "hand_pose"]))] = np.zeros(3)
     elif kind == "reshape":
         k = draw(st.sampled_from(FLOAT_KEYS + ("object_faces",)))
-        cut = draw(st.sampled_from(["last", "first", "flat"]))
+        # one face fewer is still a mesh: faces are only cut in width
+        cut = draw(st.sampled_from(["last", "flat"] if k == "object_faces" else ["last", "first", "flat"]))
         a[k] = a[k][..., :-1] if cut == "last" else a[k][:-1] if cut == "first" else a[k].reshape(-1)
         if k == "object_vertices" and cut == "first":  # dropping a vertex leaves faces that point past the end
             a[k] = a[k][:0]

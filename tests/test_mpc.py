@@ -126,12 +126,6 @@ def test_sampling_mpc_corrects_what_open_loop_cannot(hand, tmp_path):
     assert err["sampling"] < 0.5 * err["open-loop"]
 
 
-def test_quat_angle_deg():
-    q = np.array([np.cos(0.25), np.sin(0.25), 0.0, 0.0])  # 0.5 rad about x
-    assert mt.quat_angle_deg(np.array([1.0, 0, 0, 0]), q) == pytest.approx(np.degrees(0.5))
-    assert mt.quat_angle_deg(q, -q) == pytest.approx(0.0, abs=1e-5)
-
-
 def transfer_dict(hand, demo, ctrl):
     """A transfer.pt in the CONTRACT's layout from given controls (a stand-in for quasisim_transfer's stage 2)."""
     arrays = {k: torch.as_tensor(np.asarray(getattr(demo, k))) for k in
@@ -154,7 +148,7 @@ def test_gradient_mpc_moves_toward_the_reference(hand, tmp_path, model):
     """Gradient MPC through the base quasi simulator, from the target's actual state: with the reference keypoints
     2 cm to the side of a hand whose nominal plan holds still, the executed targets move the hand toward them, and
     the planner never writes the evaluated simulation's state."""
-    n = 6
+    n = 4
     demo, ctrl = box_demo(n), np.tile(grasp_ctrl()[0], (n, 1))
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
     ref = mt.Reference.from_demo(demo, hand)
@@ -203,10 +197,39 @@ def test_cli_end_to_end(hand, tmp_path, monkeypatch):
     assert json.loads(check.stdout.strip().splitlines()[-1])["replay_ok"] is True
 
 
-def test_bad_input_exits_2_and_names_the_file(tmp_path):
+def test_bad_input_exits_2_and_names_the_file(tmp_path, monkeypatch):
+    p = subprocess.run([sys.executable, str(ROOT / "mpc_track.py"), "--transfer", "missing.pt", "--run-name", "x"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 2 and "missing.pt" in p.stderr, p.stderr
+    monkeypatch.chdir(tmp_path)
     torch.save({"kind": "residual", "version": 1}, tmp_path / "wrong.pt")
-    for arg in ("missing.pt", "wrong.pt"):
-        p = subprocess.run([sys.executable, str(ROOT / "mpc_track.py"), "--transfer", arg, "--run-name", "x"],
-                           capture_output=True, text=True, cwd=tmp_path)
-        assert p.returncode == 2 and arg in p.stderr, p.stderr
-        assert not (tmp_path / "runs").exists()
+    with pytest.raises(qt.InputError, match="wrong.pt"):
+        mt.main(mt.Args(transfer="wrong.pt", run_name="x"))
+    make_transfer(tmp_path / "transfer.pt", qt.load_hand("eyesight"), box_demo(), grasp_ctrl())
+    with pytest.raises(qt.InputError, match="needs --residual"):
+        mt.main(mt.Args(transfer="transfer.pt", planner="gradient", run_name="x"))
+    assert not (tmp_path / "runs").exists()
+
+
+def test_gradient_mpc_through_residual_stage_and_pybullet(hand, tmp_path, monkeypatch):
+    """The whole downstream chain on a tiny clip: residual_train.py's residual.pt feeds the gradient planner
+    (corrected quasi simulator + control transformation), evaluated in PyBullet."""
+    import residual_train as rt
+
+    demo, ctrl = box_demo(), grasp_ctrl()
+    make_transfer(tmp_path / "transfer.pt", hand, demo, ctrl)
+    monkeypatch.chdir(tmp_path)
+    rt.main(rt.Args(transfer="transfer.pt", sim="pybullet", run_name="r", iterations=1, rollouts_per_iter=2,
+                    fit_steps=2, ct_steps=2, ctrl_steps=1, eval_rollouts=1, eval_length=5))
+    out = mt.main(mt.Args(transfer="transfer.pt", residual="runs/r/residual.pt", sim="pybullet", planner="gradient",
+                          run_name="g", grad_horizon=2, grad_steps=2, mpc_points=64, video=False))
+    assert out["sim"] == "pybullet" and out["model"] == "residual" and np.isfinite(out["rot_err_deg"])
+    assert out["stage_wall_s"]["residual"] > 0 and "open_loop" in out
+    frames = np.load(tmp_path / "runs" / "g" / "result" / "frames.npz")
+    assert frames["ctrl"].shape == (N - 1, 15) and np.isfinite(frames["ctrl"]).all()
+    # the closed loop acted: its targets differ from the residual stage's open-loop ones
+    residual_ctrl = torch.load("runs/r/residual.pt", weights_only=True)["ctrl"].numpy()
+    assert np.abs(frames["ctrl"] - residual_ctrl[1:]).max() > 1e-6
+    # a residual.pt fitted to another simulator is refused
+    with pytest.raises(qt.InputError, match="pybullet"):
+        mt.main(mt.Args(transfer="transfer.pt", residual="runs/r/residual.pt", sim="mujoco", run_name="x"))

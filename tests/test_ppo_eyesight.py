@@ -172,17 +172,26 @@ def test_curricula():
 # ---- command line ----
 
 
-@pytest.mark.parametrize("argv,needle", [(["--obs", "joint+bogus"], "bogus"), (["--controller", "torque"], "torque"),
-                                         (["--curriculum", "success"], "randombox"),
-                                         (["--eval-checkpoint", "no/such/agent.pt"], "no/such/agent.pt")])
-def test_bad_input_exits_2_naming_valid_choices(argv, needle):
+@pytest.mark.parametrize("argv,needle,valid", [(["--obs", "joint+bogus"], "bogus", "joint, force, torque, box"),
+                                               (["--controller", "torque"], "torque", "position, delta, velocity")])
+def test_bad_input_exits_2_naming_valid_choices(argv, needle, valid):
     p = run_script(*argv, "--run-name", "pytest_never_written")
     assert p.returncode == 2, p.stderr
-    assert needle in p.stderr
+    assert needle in p.stderr and valid in p.stderr
     if argv[0] == "--obs":
-        assert "joint" in p.stderr and "history<n>" in p.stderr and "randombox" in p.stderr
-    if argv[0] == "--controller":
-        assert "position, delta, velocity" in p.stderr
+        assert "history<n>" in p.stderr and "randombox" in p.stderr
+    assert not (ROOT / "runs" / "pytest_never_written").exists()
+
+
+@pytest.mark.parametrize("kwargs,needle", [(dict(curriculum="success"), "randombox"),
+                                           (dict(curriculum="steep", obs="joint+randombox"), "none, progressive"),
+                                           (dict(preset="slow"), "thesis, fast"),
+                                           (dict(eval_checkpoint="no/such/agent.pt"), "no/such/agent.pt")])
+def test_bad_input_in_process_exits_2(kwargs, needle, capsys):
+    with pytest.raises(SystemExit) as e:
+        pe.main(pe.Args(run_name="pytest_never_written", **kwargs))
+    assert e.value.code == 2
+    assert needle in capsys.readouterr().err
     assert not (ROOT / "runs" / "pytest_never_written").exists()
 
 

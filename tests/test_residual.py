@@ -245,19 +245,22 @@ def test_residual_fit_reduces_world_model_loss(hand):
     """On a small buffer the residual networks (zero at start = analytic quasi sim) must lower the tracking loss
     of the buffer's own windows."""
     torch.manual_seed(0)
-    tr, st, args = push_stage3(hand, lr=3e-3, lr_S=0.0)
+    tr, st, args = push_stage3(hand)
     ctrls = rt.exploration(tr["ctrl"].numpy(), 2, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
     buf = rt.ReplayBuffer(64)
     buf.add(rt.collect(st.sim, ctrls), ctrls)
     assert len(buf) == 22 and buf.states[0].shape == (12, st.sim.nq_hand + 13)
+    buf = rt.ReplayBuffer(11)  # the capacity keeps only the last rollout
+    buf.add(rt.collect(st.sim, ctrls), ctrls)
+    assert len(buf) == 11 and len(buf.windows(10)) == 2
 
     def total():
         with torch.no_grad():
-            return sum(float(rt.world_model_loss(st, s, 0, 8)[0]) for s in buf.states)
+            return sum(float(rt.world_model_loss(st, buf.states[0], t0, 10)[0]) for t0 in (0, 1))
 
     before = total()
-    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-3)
-    rt.fit_world_model(st, buf, opt, 12, 8, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-2)
+    rt.fit_world_model(st, buf, opt, 20, 10, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
     assert total() < 0.9 * before
 
 
