@@ -681,7 +681,7 @@ def run_eval(args: Args) -> dict:
 
 
 def train(args: Args) -> dict:
-    tokens, randombox = parse_obs(args.obs)
+    _, randombox = parse_obs(args.obs)
     check_choice(args.controller, CONTROLLERS, "--controller")
     check_choice(args.preset, PRESETS, "--preset")
     check_choice(args.curriculum, CURRICULA, "--curriculum")
@@ -856,13 +856,13 @@ def train(args: Args) -> dict:
     wall = time.time() - t_start
     env.close()
     checkpoint(iteration)
-    if curriculum.kind != "none":  # evaluate on the full randombox range, whatever level training reached
-        curriculum.set(env.pos_range_max, env.size_range[0])
+    # the evaluation env is new, so it samples the full randombox range whatever level the curriculum reached
+    reached = dict(kind=args.curriculum, level=curriculum.level(), **curriculum.state())
     res = evaluate(agent, obs_rms, args, args.eval_episodes, args.seed + 10_000,
                    run_dir / "videos" if args.capture_video else None)
     res.update(sps=(global_step - steps_at_start) / wall, env_steps=int(global_step), wall_s=wall,
                train_success_rate=float(np.mean(recent_success)) if recent_success else 0.0,
-               curriculum=dict(kind=args.curriculum, level=curriculum.level(), **curriculum.state()),
+               curriculum=reached,
                peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, run_dir=str(run_dir))
     writer.add_scalar("eval/success_rate", res["success_rate"], global_step)
     writer.close()

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+import scipy.optimize
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.spatial
@@ -44,6 +45,8 @@ class Args:
     """output folder name under runs/ (default: CleanRL-style quasisim_transfer__<exp>__<seed>__<time>)"""
     seed: int = 0
     """random seed (numpy and torch)"""
+    threads: int = 1
+    """torch threads of a transfer run (the rollout is thousands of small ops: more threads only add overhead)"""
 
     # ---- demonstration (H-data) ----
     demo: str = "synthetic:lift:box"
@@ -1426,12 +1429,9 @@ def _track_sites(hand: Hand, fk: TorchFK, q0: np.ndarray, sites, target: np.ndar
     tgt = torch.as_tensor(target * 1000.0, dtype=torch.float64)
     sw = torch.as_tensor(np.sqrt(weight / weight.mean()), dtype=torch.float64)[:, None]
     scale = torch.where(fk.jnt_slide, 1000.0, 50.0).to(torch.float64)[torch.argsort(fk.jnt_qposadr)]
-    ss = float(np.sqrt(smooth))
     couplings = _hand_info(hand.spec_xml)["couplings"]
     lo = torch.as_tensor(hand.joint_range[:, 0])
     hi = torch.as_tensor(hand.joint_range[:, 1])
-    eye = torch.eye(nq, dtype=torch.float64)
-    lam = torch.full((T, 1, 1), 1e-3, dtype=torch.float64)
 
     def residual(qp, jacobian=False):
         qe = project_qpos(hand, qp)
@@ -1450,14 +1450,46 @@ def _track_sites(hand: Hand, fk: TorchFK, q0: np.ndarray, sites, target: np.ndar
             return qp
         return 0.5 * (torch.cat([qp[1:2], qp[:-1]]) + torch.cat([qp[1:], qp[-2:-1]]))
 
+    with _torch_threads(IK_TORCH_THREADS):
+        q, cost = _lm_loop(hand, q, residual, neighbours, scale, smooth, iters, lo, hi)
+    if not torch.isfinite(q).all():
+        raise RuntimeError(f"IK of hand {hand.name} diverged (non-finite joint values)")
+    return project_qpos(hand, q).numpy(), float(cost.mean())
+
+
+# The IK's tensors are small (frames x a few dozen joints): intra-op threads only add synchronisation, which on the
+# shared 2-core machine made it many times slower (sweeps/bench_hands.sh measures the ratio).
+IK_TORCH_THREADS = 1
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _lm_loop(hand, q, residual, neighbours, scale, smooth, iters, lo, hi):
+    """Levenberg-Marquardt iterations of _track_sites, with a damping factor and an accept test per frame."""
+    T, nq = q.shape
+    ss = float(np.sqrt(smooth))
+    eye = torch.eye(nq, dtype=torch.float64)
+    lam = torch.full((T, 1, 1), 1e-3, dtype=torch.float64)
     cost = torch.zeros(T, dtype=torch.float64)
     for _ in tqdm.trange(iters, desc=f"IK {hand.name}", leave=False, disable=T * iters < 20_000):
         r, jac = residual(q, jacobian=True)
         mean = neighbours(q)
         rs = ss * scale * (q - mean)
         cost = (r**2).sum(1) + (rs**2).sum(1)
-        h = jac.transpose(1, 2) @ jac + torch.diag(smooth * scale**2)
         g = (jac.transpose(1, 2) @ r[..., None])[..., 0] + ss * scale * rs
+        # joints held at a limit by a gradient pushing outward leave the step (projected LM's active set)
+        held = ((q <= lo + 1e-9) & (g > 0)) | ((q >= hi - 1e-9) & (g < 0))
+        jac = jac * (~held)[:, None, :]
+        g = torch.where(held, 0.0, g)
+        h = jac.transpose(1, 2) @ jac + torch.diag(smooth * scale**2)
         damp = lam * (torch.diag_embed(torch.diagonal(h, dim1=1, dim2=2)) + 1e-6 * eye)
         q_new = project_qpos(hand, q - torch.linalg.solve(h + damp, g), couple=False)
         r_new, _ = residual(q_new)
@@ -1466,9 +1498,7 @@ def _track_sites(hand: Hand, fk: TorchFK, q0: np.ndarray, sites, target: np.ndar
         q = torch.where(better[:, None], q_new, q)
         cost = torch.where(better, cost_new, cost)
         lam = torch.where(better[:, None, None], lam / 3, lam * 4).clamp(1e-9, 1e6)
-    if not torch.isfinite(q).all():
-        raise RuntimeError(f"IK of hand {hand.name} diverged (non-finite joint values)")
-    return project_qpos(hand, q).numpy(), float(cost.mean())
+    return q, cost
 
 
 def _rest_pose(hand: Hand, n: int) -> np.ndarray:
@@ -1570,28 +1600,33 @@ SYNTHETIC_OBJECTS = ("box", "cylinder", "duck", "mug")
 SYNTH_FPS = 30.0
 SYNTH_SUBSTEPS = 16  # physics steps per recorded frame (dt = 2.1 ms)
 SYNTH_OBJECT_MASS = 0.1  # kg
-SYNTH_OBJECT_SIZE = {"duck": 0.08, "mug": 0.06}  # largest horizontal extent after scaling, m
+SYNTH_OBJECT_SIZE = {"duck": 0.07, "mug": 0.06}  # largest horizontal extent after scaling, m
 SYNTH_HAND_POINTS = 256  # hand surface samples recorded per frame
 SYNTH_FRICTION = (1.0, 0.02, 1e-3)  # sliding, torsional, rolling
 SYNTH_IMPRATIO = 10.0
+# a stiffer table than MuJoCo's default (time constant 0.02 s): the light thumb phalanges, pressed down by their
+# servos when the thumb brushes the table, would otherwise sink ~2 cm into it
+SYNTH_TABLE_SOLREF = (0.005, 1.0)
 # The grasp (hand frame: x toward the fingers, y toward the thumb side, z out of the back of the hand; the hand is
 # palm down at q = 0): the object's centre sits SYNTH_GRASP_CENTRE below the palm, between the thumb, which points
 # down and sweeps toward +x as its CMC abduction opens, and the fingertips, which sweep toward -x as they flex, so
 # the two squeeze the object antipodally along x. Closed targets lie beyond contact: the force-limited position
 # servos then press (finger and thumb torques are capped by the hand's forcerange).
-SYNTH_GRASP_CENTRE = (0.075, 0.0, -0.075)
+SYNTH_GRASP_CENTRE = (0.07, 0.0, -0.065)
 SYNTH_FINGERS_OPEN = (0.55, 0.45, 0.25)  # MCP flex, PIP, DIP (rad)
 SYNTH_FINGERS_CLOSED = (1.1, 1.05, 0.6)
-SYNTH_THUMB_OPEN = {"thumb_cmc_abd": 0.9, "thumb_cmc_flex": 0.6, "thumb_mcp_flex": 0.3, "thumb_ip": 0.3}
-SYNTH_THUMB_CLOSED = {"thumb_cmc_abd": -0.3, "thumb_cmc_flex": 0.6, "thumb_mcp_flex": 0.3, "thumb_ip": 0.3}
+# thumb MCP, IP and tip keypoints (hand frame) open and closed; joint targets by IK (`_thumb_ik`), so the grasp does
+# not depend on how the hand model parameterises its thumb
+SYNTH_THUMB_OPEN = ((0.0195, 0.0305, -0.0232), (0.0172, 0.0270, -0.0529), (0.0159, 0.0148, -0.0803))
+SYNTH_THUMB_CLOSED = ((0.0492, 0.0195, -0.0303), (0.0657, 0.0091, -0.0531), (0.0752, -0.0070, -0.0765))
 # Task scripts: keyframes (time s, dx, dy, dz of the grasp centre from the object's start in m, yaw about world z in
 # deg, finger closure 0..1); in between, smoothstep interpolation. The hand starts open, 9 cm to the side (-y).
 _APPROACH = [(0.0, 0, -0.09, 0, 0, 0), (0.5, 0, 0, 0, 0, 0), (0.9, 0, 0, 0, 0, 1), (1.1, 0, 0, 0, 0, 1)]
 SYNTH_SCRIPTS = {
     "lift": [*_APPROACH, (2.1, 0, 0, 0.10, 0, 1), (2.5, 0, 0, 0.10, 0, 1)],
     "rotate": [*_APPROACH, (1.4, 0, 0, 0.02, 0, 1), (2.4, 0, 0, 0.02, 75, 1), (2.8, 0, 0, 0.02, 75, 1)],
-    "slide": [*_APPROACH[:3], (1.1, 0, 0, -0.002, 0, 1), (2.3, 0.12, 0, -0.002, 0, 1), (2.6, 0.12, 0, -0.002, 0, 1)],
-    "place": [*_APPROACH, (1.6, 0, 0, 0.06, 0, 1), (2.8, 0, 0.12, 0.06, 0, 1), (3.4, 0, 0.12, 0.002, 0, 1),
+    "slide": [*_APPROACH, (2.5, 0.15, 0, 0, 0, 1), (2.8, 0.15, 0, 0, 0, 1)],
+    "place": [*_APPROACH, (1.6, 0, 0, 0.07, 0, 1), (2.8, 0, 0.12, 0.07, 0, 1), (3.4, 0, 0.12, 0.002, 0, 1),
               (3.9, 0, 0.12, 0.002, 0, 0), (4.2, 0, 0.12, 0.06, 0, 0)],
 }
 SYNTH_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "quasisim_transfer", "synthetic")
@@ -1618,6 +1653,24 @@ def synthetic_object(obj: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
 
 
+def _thumb_ik(hand, targets) -> tuple[list[int], np.ndarray]:
+    """Thumb joint angles within limits whose MCP, IP and tip keypoints (sites 2, 3, 4) best reach `targets` (hand
+    frame, root at the origin): the grasp is defined by where the thumb is, not by its joint parameterisation."""
+    model = hand_model(hand)
+    data = mujoco.MjData(model)
+    thumb = [i for i, n in enumerate(hand.joint_names) if n.startswith("thumb_")]
+    sites = [model.site(HUMAN_KEYPOINT_SITES[k]).id for k in (2, 3, 4)]
+    lo, hi = hand.joint_range[thumb, 0], hand.joint_range[thumb, 1]
+
+    def residual(x):
+        data.qpos[:] = 0
+        data.qpos[thumb] = x
+        mujoco.mj_kinematics(model, data)
+        return (data.site_xpos[sites] - np.asarray(targets)).ravel()
+
+    return thumb, scipy.optimize.least_squares(residual, (lo + hi) / 2, bounds=(lo, hi)).x
+
+
 def _smoothstep(u):
     return u * u * (3 - 2 * u)
 
@@ -1636,7 +1689,7 @@ def simulate_synthetic(task: str, obj: str, seed: int = 0, noise_mm: float = 0.0
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = SYNTH_IMPRATIO
     spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.01],
-                            friction=SYNTH_FRICTION)
+                            friction=SYNTH_FRICTION, solref=SYNTH_TABLE_SOLREF)
     spec.add_mesh(name="object_mesh", uservert=vertices.ravel().tolist(), userface=faces.ravel().tolist())
     half = (vertices.max(0) - vertices.min(0)) / 2
     body = spec.worldbody.add_body(name="object", pos=[0, 0, -vertices[:, 2].min()])
@@ -1653,8 +1706,8 @@ def simulate_synthetic(task: str, obj: str, seed: int = 0, noise_mm: float = 0.0
 
     centre_h = np.array(SYNTH_GRASP_CENTRE)
     q_open, q_closed = np.zeros(nq_hand), np.zeros(nq_hand)
-    for joint in SYNTH_THUMB_OPEN:
-        q_open[jid[joint]], q_closed[jid[joint]] = SYNTH_THUMB_OPEN[joint], SYNTH_THUMB_CLOSED[joint]
+    thumb, q_open_thumb = _thumb_ik(hand, SYNTH_THUMB_OPEN)
+    q_open[thumb], q_closed[thumb] = q_open_thumb, _thumb_ik(hand, SYNTH_THUMB_CLOSED)[1]
     for digit in DIGITS[1:]:
         for k, joint in enumerate((f"{digit}_mcp_flex", f"{digit}_pip", f"{digit}_dip")):
             q_open[jid[joint]], q_closed[jid[joint]] = SYNTH_FINGERS_OPEN[k], SYNTH_FINGERS_CLOSED[k]
@@ -2216,7 +2269,8 @@ class QuasiSim(torch.nn.Module):
         is the same): chosen on the previous rollout's trajectory (or a no-grad pass), then checked on this one's
         and the pass redone with more points if one was missed.
         share: the point count the stiffness is shared over (default P; the culled pass keeps the full P).
-        Returns pos (T,3), quat (T,4) of the mesh frame, and the final state."""
+        Returns pos (T,3), quat (T,4) of the mesh frame, the final state, hand_keep (the indices of the hand points
+        simulated: every point that can touch the object) and points_simulated (with the table's, when culled)."""
         T, P = hand_points.shape[:2]
         hand_points = hand_points.to(self.sdf_table.dtype)
         if cull and torch.is_grad_enabled() and P:
@@ -2237,8 +2291,11 @@ class QuasiSim(torch.nn.Module):
                 guess = (out["pos"].detach(), out["quat"].detach())
             self._guess = guess
             out["points_simulated"] = int(keep.sum()) + int(tkeep.sum())
+            out["hand_keep"] = torch.nonzero(keep).squeeze(1)
             return out
-        return self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None)
+        out = self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None)
+        out["hand_keep"] = torch.arange(P)
+        return out
 
     def _rollout(self, hand_points, row, pos0, quat0, vel0, angvel0, wrench, share, table_keep) -> dict:
         T, P = hand_points.shape[:2]
@@ -2410,12 +2467,13 @@ class TransferProblem:
         hi = torch.as_tensor(hand.joint_range[:, 1], dtype=q_raw.dtype)
         terms["limit"] = (torch.relu(q_raw - hi) + torch.relu(lo - q_raw)).square().sum(-1).mean()
         terms["smooth"] = _second_diff(q_raw) + (_second_diff(row["alpha"] * act) if act is not None else 0.0)
-        depth = self.sim.penetration(pts, out["pos"].detach(), out["quat"].detach())
-        terms["pen"] = depth.square().mean()
-        terms["act"] = (row["alpha"] * act).square().sum(-1).mean() if act is not None else q_raw.sum() * 0
+        # only simulated points can be inside the object (the others stayed > d_c away from it)
+        depth = self.sim.penetration(pts[:, out["hand_keep"]], out["pos"].detach(), out["quat"].detach())
+        terms["pen"] = depth.square().sum(1).mean() / pts.shape[1]
+        terms["act"] = (row["alpha"] * act).square().sum(-1).mean() if act is not None else torch.zeros(())
         loss = (a.w_obj * terms["obj"] + a.w_hand * terms["hand"] + a.w_limit * terms["limit"]
                 + a.w_smooth * terms["smooth"] + a.w_pen * terms["pen"] + a.w_act * terms["act"])
-        return loss, {k: float(v) for k, v in terms.items()}, dict(out=out, pts=pts, q=q, depth=depth)
+        return loss, {k: float(v.detach()) for k, v in terms.items()}, dict(out=out, pts=pts, q=q, depth=depth)
 
     @staticmethod
     def keypoint_sites(hand: Hand) -> tuple[list[str], np.ndarray]:
@@ -2426,9 +2484,9 @@ class TransferProblem:
     def metrics(self, hand: Hand, fk: TorchFK, q: torch.Tensor, pts: torch.Tensor, out: dict, depth) -> dict:
         with torch.no_grad():
             kp = fk.site_positions(q, list(hand.keypoint_sites)).numpy()
+        pen = depth.detach().amax(1).numpy() * 1000.0 if depth.shape[1] else np.zeros(self.T)
         m = compute_metrics(self.demo, out["pos"].detach().numpy(), out["quat"].detach().numpy(), kp,
-                            hand.human_keypoint_index, pts.detach().numpy(),
-                            depth.detach().amax(1).numpy() * 1000.0)
+                            hand.human_keypoint_index, pts.detach().numpy(), pen)
         m.pop("per_frame", None)
         return m
 
@@ -2464,6 +2522,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
     prob = TransferProblem(args, demo)
     rows, sim, T = prob.rows, prob.sim, prob.T
     run = args.run_name or f"quasisim_transfer__{os.path.basename(args.demo.rstrip('/'))}__{args.seed}__{int(t_start)}"

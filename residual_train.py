@@ -62,7 +62,7 @@ class Args:
     """object mass (kg); default: the identified mass S.mass of transfer.pt"""
 
     # ---- the loop (seed A.3 / C.3) ----
-    iterations: int = 3
+    iterations: int = 2
     """outer iterations: sample the target simulator -> fit residual physics + control transformation -> optimise
     controls"""
     rollouts_per_iter: int = 6
@@ -73,19 +73,19 @@ class Args:
     """replay buffer length in frame transitions (seed 1,024)"""
     window: int = 19
     """world-model training rollout length in frames (seed 19)"""
-    fit_steps: int = 60
+    fit_steps: int = 40
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
     lr: float = 1e-4
     """RAdam learning rate of the residual networks (seed 1e-4)"""
     lr_S: float = 1e-2
     """learning rate of the quasi simulator's parameters S (log-space), identified with the residual; 0 keeps S"""
-    ct_steps: int = 200
+    ct_steps: int = 100
     """control-transformation steps per iteration (minibatches of buffer transitions)"""
     ct_batch: int = 256
     """control-transformation minibatch size"""
     ct_lr: float = 1e-3
     """control-transformation RAdam learning rate"""
-    ctrl_steps: int = 10
+    ctrl_steps: int = 8
     """control-optimisation Adam steps per iteration in the corrected quasi simulator (seed 256)"""
     ctrl_lr: float = 2e-3
     """control-optimisation learning rate (joint-target units: m, rad)"""
@@ -95,7 +95,7 @@ class Args:
     """weight of hand-object penetration (per mm^2) in control optimisation"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
-    eval_rollouts: int = 3
+    eval_rollouts: int = 2
     """held-out target rollouts (fresh noise) for the world-model accuracy figures"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""

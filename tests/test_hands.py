@@ -238,7 +238,7 @@ def smooth_human_clip(hand, frames, seed):
 def test_fit_human_hand_recovers_known_pose():
     truth = qt.load_hand("human", palm=np.array(qt.HUMAN_PALM) * 0.93, bones=np.array(qt.HUMAN_BONES) * 0.95)
     q_true, kp = smooth_human_clip(truth, 12, seed=9)
-    hand, q, info = qt.fit_human_hand(kp, iters=250)
+    hand, q, info = qt.fit_human_hand(kp)
     np.testing.assert_allclose(hand.params["bones"], truth.params["bones"], atol=1e-6)
     assert q.shape == q_true.shape and info["frames"] == 12
     assert info["keypoint_err_mean_mm"] < 0.5 and info["keypoint_err_max_mm"] < 2.0
@@ -268,7 +268,7 @@ def test_retarget_respects_limits_and_tracks(name):
     assert lo.min() < 0 < hi.max()
     hand = qt.load_hand(name)
     q0, info0 = qt.retarget(hand, kp, iters=0)
-    q, info = qt.retarget(hand, kp, iters=200)
+    q, info = qt.retarget(hand, kp)
     assert q.shape == (16, len(hand.joint_names))
     assert info["joint_limit_violations"] == 0 and info["tendon_limit_violations"] == 0
     assert qt.limit_violations(hand, q) == {"joint_limit_violations": 0, "tendon_limit_violations": 0}
@@ -281,5 +281,20 @@ def test_retarget_respects_limits_and_tracks(name):
 def test_retarget_human_to_itself_is_exact():
     human = qt.load_hand("human")
     q_true, kp = smooth_human_clip(human, 10, seed=11)
-    q, info = qt.retarget(human, kp, iters=250, smooth=0.0)
+    q, info = qt.retarget(human, kp, smooth=0.0)
     assert info["fingertip_err_mean_mm"] < 1.0 and info["wrist_err_mean_mm"] < 1.0
+
+
+def test_fit_and_retarget_real_clips(data_dir):
+    """The real recordings (figures for all clips: sweeps/bench_hands.sh): the MANO-fitted DexMV clip is explained
+    by the human hand to about a millimetre; the MediaPipe clip retargets with no limit violations."""
+    demo = qt.load_demo(str(data_dir / "dexmv_relocate_mustard"))
+    hand, q, info = qt.fit_human_hand(demo.hand_keypoints)
+    assert info["keypoint_err_mean_mm"] < 2.0 and info["keypoint_err_p95_mm"] < 5.0
+    assert info["mirrored_frames_fraction"] == 0.0 and info["joint_limit_violations"] == 0
+    assert 0.06 < np.linalg.norm(hand.params["palm"][2]) < 0.12  # wrist to middle MCP of an adult hand
+    demo = qt.load_demo(str(data_dir / "mediapipe_hand" / "human_joint_right.pkl"), frames="0:150")
+    for name, tol in (("shadow", 5.0), ("eyesight", 8.0)):
+        q, info = qt.retarget(qt.load_hand(name), demo.hand_keypoints, fps=demo.fps)
+        assert info["joint_limit_violations"] == 0 and info["tendon_limit_violations"] == 0
+        assert info["fingertip_err_mean_mm"] < tol

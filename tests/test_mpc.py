@@ -233,3 +233,27 @@ def test_gradient_mpc_through_residual_stage_and_pybullet(hand, tmp_path, monkey
     # a residual.pt fitted to another simulator is refused
     with pytest.raises(qt.InputError, match="pybullet"):
         mt.main(mt.Args(transfer="transfer.pt", residual="runs/r/residual.pt", sim="mujoco", run_name="x"))
+
+
+def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
+    """sweeps/aggregate.py: one row per clip, group means, success = fraction of clips, JSON last line."""
+    rows = [("bench__a__shadow__mujoco__sampling", "x.pkl", 10.0, 1.0, 1), ("bench__b__shadow__mujoco__sampling",
+            "synthetic:lift:box", 20.0, 3.0, 0), ("bench__c__shadow__mujoco__sampling", "y.pkl", 30.0, 5.0, 0)]
+    for run, demo, rot, trans, s3 in rows:
+        (tmp_path / run).mkdir()
+        out = {"rot_err_deg": rot, "trans_err_cm": trans, "mpjpe_mm": 1.0, "cd_mm": 1.0, "success_s1": 0.0,
+               "success_s2": 0.0, "success_s3": float(s3), "penetration_max_mm": 1.0, "penetration_mean_mm": 0.5,
+               "wall_s": 9.0, "planner": "sampling", "model": "-", "sim": "mujoco", "hand": "shadow", "demo": demo,
+               "stage_wall_s": {"transfer": 100.0, "sampling": 8.0}, "replay_max_abs_err": 0.0}
+        (tmp_path / run / "mpc_track.json").write_text("progress\n" + json.dumps(out) + "\n")
+    p = subprocess.run([sys.executable, str(ROOT / "sweeps" / "aggregate.py"), "--runs", str(tmp_path / "bench__*"),
+                        "--out", str(tmp_path / "summary")], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    last = json.loads(p.stdout.strip().splitlines()[-1])
+    assert last["clips"] == 3
+    groups = {g["set"]: g for g in last["groups"]}
+    assert groups["real"]["clips"] == 2 and groups["real"]["rot_err_deg"] == pytest.approx(20.0)
+    assert groups["real"]["success_s3"] == pytest.approx(0.5) and groups["synthetic"]["trans_err_cm"] == 3.0
+    assert groups["real"]["wall_s_transfer"] == 100.0
+    md = (tmp_path / "summary.md").read_text()
+    assert md.count("| a | shadow__mujoco__sampling |") == 1 and (tmp_path / "summary.png").is_file()

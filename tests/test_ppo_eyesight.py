@@ -100,6 +100,26 @@ def test_obs_contents_match_the_state():
     env.close()
 
 
+def test_thesis_preset_is_tables_3_1_and_3_2():
+    env = pe.LiftVec(num_envs=2, preset="thesis", nthread=1)
+    m = env.env_model[0]
+    o = m.opt
+    assert (o.timestep, o.iterations, o.noslip_iterations, o.impratio, o.tolerance) == (0.001, 150, 30, 10, 1e-12)
+    assert o.solver == mujoco.mjtSolver.mjSOL_CG and o.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert env.substeps == 40  # 25 Hz control
+    for g in range(m.ngeom):
+        assert m.geom_condim[g] == 3 and m.geom_friction[g, 0] == 3.0 and m.geom_margin[g] == pytest.approx(1e-5)
+        np.testing.assert_allclose(m.geom_solimp[g, :3], [0.99, 0.99, 0.001])
+        np.testing.assert_allclose(m.geom_solref[g], [0.0002, 1])
+    fingers = [m.joint(f"hand/{j}").dofadr[0] for j in JOINTS[6:]]
+    np.testing.assert_allclose(m.dof_damping[fingers], 0.05)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(np.random.default_rng(0).uniform(-1, 1, (2, 12)))
+    assert np.isfinite(env.state).all()
+    env.close()
+
+
 def test_delta_controller_follows_eq_4_1_to_4_4():
     env = pe.LiftVec(num_envs=1, controller="delta", nthread=1)
     env.reset(seed=0)
@@ -237,3 +257,27 @@ def test_eval_checkpoint_reproduces_training_normalisation(short_run):
     assert ev["success_rate"] == res["success_rate"]
     ckpt = torch.load(run_dir / "agent.pt", weights_only=True)
     assert ev["obs_rms_count"] == pytest.approx(ckpt["obs_rms"]["count"])
+
+
+def test_divergence_is_detected_and_named():
+    env = pe.LiftVec(num_envs=3, nthread=1)
+    env.reset(seed=0)
+    env.state[1, 1 + 16] = np.nan  # a corrupted block position in environment 1
+    with pytest.raises(FloatingPointError, match=r"environments \[1\]"):
+        env.step(np.zeros((3, 12)))
+    env.close()
+
+
+def test_resume_continues_the_run():
+    name = "pytest_ppo_resume"
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+    common = dict(num_envs=4, num_steps=64, hidden=32, update_epochs=2, eval_episodes=2, nthread=1, run_name=name)
+    pe.train(pe.Args(total_timesteps=512, **common))
+    first = torch.load(ROOT / "runs" / name / "agent.pt", weights_only=True)
+    assert first["iteration"] == 2 and first["global_step"] == 512
+    res = pe.train(pe.Args(total_timesteps=1024, resume=str(ROOT / "runs" / name / "agent.pt"), **common))
+    second = torch.load(ROOT / "runs" / name / "agent.pt", weights_only=True)
+    assert second["iteration"] == 4 and second["global_step"] == 1024 and res["env_steps"] == 1024
+    assert second["obs_rms"]["count"] > first["obs_rms"]["count"]
+    assert not torch.equal(first["agent"]["actor_mean.0.weight"], second["agent"]["actor_mean.0.weight"])
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)

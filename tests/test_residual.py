@@ -242,26 +242,27 @@ def push_stage3(hand, sim_name="mujoco", **kw):
 
 
 def test_residual_fit_reduces_world_model_loss(hand):
-    """On a small buffer the residual networks (zero at start = analytic quasi sim) must lower the tracking loss
-    of the buffer's own windows."""
+    """On a small buffer the residual networks (zero at start = the analytic quasi sim) must lower the loss of
+    tracking the buffer's transitions; the buffer keeps only its last `capacity` transitions."""
     torch.manual_seed(0)
     tr, st, args = push_stage3(hand)
     ctrls = rt.exploration(tr["ctrl"].numpy(), 2, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
-    buf = rt.ReplayBuffer(64)
+    buf = rt.ReplayBuffer(15)
     buf.add(rt.collect(st.sim, ctrls), ctrls)
-    assert len(buf) == 22 and buf.states[0].shape == (12, st.sim.nq_hand + 13)
-    buf = rt.ReplayBuffer(11)  # the capacity keeps only the last rollout
-    buf.add(rt.collect(st.sim, ctrls), ctrls)
-    assert len(buf) == 11 and len(buf.windows(10)) == 2
+    assert len(buf) == 11 and buf.states[0].shape == (12, st.sim.nq_hand + 13)
+    short = ctrls[:, :5]  # 5 transitions: one window, before the box's tipping makes the loss chaotic
+    buf = rt.ReplayBuffer(5)
+    buf.add(rt.collect(st.sim, short), short)
+    assert len(buf) == 5 and buf.windows(5) == [(0, 0)]
 
-    def total():
+    def loss():
         with torch.no_grad():
-            return sum(float(rt.world_model_loss(st, buf.states[0], t0, 10)[0]) for t0 in (0, 1))
+            return float(rt.world_model_loss(st, buf.states[0], 0, 5)[0])
 
-    before = total()
-    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-2)
-    rt.fit_world_model(st, buf, opt, 20, 10, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
-    assert total() < 0.9 * before
+    before = loss()
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-2)
+    rt.fit_world_model(st, buf, opt, 25, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
+    assert loss() < 0.8 * before
 
 
 def test_collect_matches_sequential_stepping(hand):

@@ -1,0 +1,63 @@
+#!/usr/bin/env bash
+# Speed of the quasi-physical simulator (issue 4). Prints ratios measured side by side in one process (the machine
+# is shared: absolute times move with its load, which is printed too).
+#  1. forward + backward of one 60-frame rollout, 1,000 Shadow surface points, the stiffest curriculum row, one
+#     thread: the default (contact culling) vs. every point simulated; FK of the hand included; profile to stderr.
+#  2. (FULL=1) stages 1-2 of a 60-frame clip on 2 threads, the default Args: wall-clock from the run's JSON.
+# Usage: sweeps/bench_quasisim.sh            FULL=1 sweeps/bench_quasisim.sh
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DEMO=${DEMO:-../shared/data/dexmv_relocate_mustard}
+FRAMES=${FRAMES:-50:110}
+mkdir -p runs/bench_quasisim
+python - "$DEMO" "$FRAMES" <<'PY' | tee runs/bench_quasisim/rollout.json
+import json, os, statistics, sys, time
+import torch
+import quasisim_transfer as qt
+
+torch.set_num_threads(1)
+demo = qt.load_demo(sys.argv[1], sys.argv[2])
+hand = qt.load_hand("shadow")
+q, _ = qt.retarget(hand, demo.hand_keypoints, fps=demo.fps)
+body, local = qt.sample_surface_points(hand, 1000)
+fk = qt.TorchFK(hand)
+prob_args = qt.Args(demo=sys.argv[1], frames=sys.argv[2])
+prob = qt.TransferProblem(prob_args, demo)
+row = prob.rows[-1]
+qt_ = torch.as_tensor(q, dtype=torch.float64).requires_grad_(True)
+
+
+def once(cull):
+    t = time.perf_counter()
+    pts = qt.point_trajectory(fk, body, local, qt_)
+    out = prob.sim.rollout(pts, row, prob.ref_pos[0], prob.ref_quat[0], prob.vel0, prob.angvel0, cull=cull)
+    qt.object_loss(out["pos"], out["quat"], prob.ref_pos, prob.ref_quat).backward()
+    return time.perf_counter() - t, out.get("points_simulated", 1000 + len(prob.sim.object_points))
+
+
+res = {}
+for cull in (True, False, True, False, True, False, True, False, True, False):  # interleaved: same load for both
+    dt, n = once(cull)
+    res.setdefault(cull, []).append(dt)
+    res[f"n{cull}"] = n
+x = torch.zeros(3)
+t = time.perf_counter()
+for _ in range(10000):
+    x = x + 1
+op_us = (time.perf_counter() - t) / 10000 * 1e6
+from torch.profiler import profile
+with profile() as prof:
+    once(True)
+print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15), file=sys.stderr)
+fast, slow = statistics.median(res[True][1:]), statistics.median(res[False][1:])
+print(json.dumps(dict(rollout_fwd_bwd_ms=round(fast * 1e3, 1), rollout_all_points_ms=round(slow * 1e3, 1),
+                      speedup=round(slow / fast, 2), points_simulated=res["nTrue"], hand_points=1000,
+                      frames=demo.num_frames, substeps=prob.sim.substeps, row=row, tiny_op_us=round(op_us, 2),
+                      load_avg=os.getloadavg()[0])))
+PY
+if [[ "${FULL:-0}" == "1" ]]; then
+  OMP_NUM_THREADS=2 python quasisim_transfer.py --demo "$DEMO" --frames "$FRAMES" --hand shadow \
+    --run-name bench_quasisim/stages --no-resume --no-video | tail -1 > runs/bench_quasisim/stages.json
+  python -c "import json; d=json.load(open('runs/bench_quasisim/stages.json')); \
+print(json.dumps(dict(stages_wall_s=round(d['wall_s'], 1), **json.load(open('runs/bench_quasisim/rollout.json')))))"
+fi
