@@ -85,7 +85,7 @@ class Args:
     """base-soften: relative range of the sampled contact coefficients (seed: +-10 %)"""
     soften_samples: int = 4
     """base-soften: contact-coefficient samples averaged per gradient step"""
-    mpc_points: int = 512
+    mpc_points: int = 256
     """hand points (a fixed random subset of transfer.pt's point set) the gradient planner simulates"""
 
     # ---- sampling planner ----

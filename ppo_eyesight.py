@@ -316,6 +316,9 @@ class LiftVec:
         self.lo, self.hi = m.actuator_ctrlrange[CONTROLLED, 0], m.actuator_ctrlrange[CONTROLLED, 1]
         self.nthread = max(1, nthread)
         self.pool = rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
+        # one chunk of environments per thread: a control step is only a few physics steps per environment, too
+        # little work to hand out env by env (rollout's default chunking) without the pool's overhead showing
+        self.chunk = max(1, -(-self.n // self.nthread))
         self.datas = [mujoco.MjData(m) for _ in range(self.nthread)]
         self.hist_n = max([n for name, n in self.tokens if name == "history"], default=1)
         self.obs_dim = obs_size(self.tokens)
@@ -386,12 +389,16 @@ class LiftVec:
         ctrl[:, 0, CONTROLLED] = self.cmd
         self.pool.rollout(self.env_model, self.datas, self.state, np.repeat(ctrl, self.substeps, axis=1),
                           control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True, nstep=self.substeps,
-                          state=self.out_state, sensordata=self.out_sens)
+                          state=self.out_state, sensordata=self.out_sens, chunk_size=self.chunk)
         self.state[:] = self.out_state[:, -1]
         self.sens[:] = self.out_sens[:, -1]
-        if not np.isfinite(self.state).all():
-            bad = np.flatnonzero(~np.isfinite(self.state).all(1))
-            raise FloatingPointError(f"physics diverged (non-finite state) in environments {bad.tolist()}")
+        # MuJoCo resets a simulation whose state or accelerations go bad (with a warning), which shows up as a
+        # clock that restarted; either that or a non-finite state means the physics diverged
+        clock = (self.t + 1) * self.substeps * self.dt
+        bad = np.flatnonzero(~np.isfinite(self.state).all(1) | (np.abs(self.state[:, 0] - clock) > self.dt / 2))
+        if len(bad):
+            raise FloatingPointError(f"physics diverged (MuJoCo reset or non-finite state) in environments "
+                                     f"{bad.tolist()}")
         q = self.state[:, 1:1 + self.nq]
         self.hist = np.roll(self.hist, 1, axis=1)
         self.hist[:, 0] = q[:, CONTROLLED]

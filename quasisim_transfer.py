@@ -947,7 +947,10 @@ def _human_spec(palm, bones) -> mujoco.MjSpec:
     site = {"size": [0.004 * s, 0, 0], "group": 3}
     root.add_site(name=HUMAN_KEYPOINT_SITES[0], **site)
     root.add_site(name="kp_wrist_0", **site)
-    capsule = {"type": mujoco.mjtGeom.mjGEOM_CAPSULE, "density": 1000.0, "condim": 3, "friction": [1.0, 0.005, 1e-4]}
+    # contype 1 / conaffinity 0, as in the Shadow model: the hand touches objects and the table but not itself
+    # (neighbouring capsules of a real-sized hand overlap at rest, e.g. ring and little finger)
+    capsule = {"type": mujoco.mjtGeom.mjGEOM_CAPSULE, "density": 1000.0, "condim": 3, "friction": [1.0, 0.005, 1e-4],
+               "contype": 1, "conaffinity": 0}
     # palm: the four metacarpals and the carpus as capsules
     r_palm = 0.011 * s
     for f in range(1, 5):
@@ -1624,8 +1627,8 @@ SYNTH_THUMB_CLOSED = ((0.0492, 0.0195, -0.0303), (0.0657, 0.0091, -0.0531), (0.0
 _APPROACH = [(0.0, 0, -0.09, 0, 0, 0), (0.5, 0, 0, 0, 0, 0), (0.9, 0, 0, 0, 0, 1), (1.1, 0, 0, 0, 0, 1)]
 SYNTH_SCRIPTS = {
     "lift": [*_APPROACH, (2.1, 0, 0, 0.10, 0, 1), (2.5, 0, 0, 0.10, 0, 1)],
-    "rotate": [*_APPROACH, (1.4, 0, 0, 0.02, 0, 1), (2.4, 0, 0, 0.02, 75, 1), (2.8, 0, 0, 0.02, 75, 1)],
-    "slide": [*_APPROACH, (2.5, 0.15, 0, 0, 0, 1), (2.8, 0.15, 0, 0, 0, 1)],
+    "rotate": [*_APPROACH, (1.4, 0, 0, 0.02, 0, 1), (2.4, 0, 0, 0.02, 90, 1), (2.8, 0, 0, 0.02, 90, 1)],
+    "slide": [*_APPROACH, (2.5, 0, 0.15, 0, 0, 1), (2.8, 0, 0.15, 0, 0, 1)],
     "place": [*_APPROACH, (1.6, 0, 0, 0.07, 0, 1), (2.8, 0, 0.12, 0.07, 0, 1), (3.4, 0, 0.12, 0.002, 0, 1),
               (3.9, 0, 0.12, 0.002, 0, 0), (4.2, 0, 0.12, 0.06, 0, 0)],
 }

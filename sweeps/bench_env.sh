@@ -44,7 +44,7 @@ for preset in pe.PRESETS:
     for r in range(rounds):
         e = r % episodes
         t0, c0 = time.perf_counter(), time.process_time()
-        pool.rollout(m, datas, inits[e], ctrls[e], control_spec=mujoco.mjtState.mjSTATE_CTRL.value)
+        pool.rollout(m, datas, inits[e], ctrls[e], control_spec=mujoco.mjtState.mjSTATE_CTRL.value, chunk_size=env.chunk)
         raw_rates.append(pe.EPISODE_STEPS * sub * n / (time.perf_counter() - t0))
         raw_cpu.append(pe.EPISODE_STEPS * sub * n / (time.process_time() - c0))
         env.reset(seed=e)

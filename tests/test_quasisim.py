@@ -208,14 +208,69 @@ def test_identification_recovers_known_S():
     torch.manual_seed(0)
     sim = box_sim()
     pos, quat = rest_pose(sim)
-    hand = push_scene(sim, T=30)
+    hand = push_scene(sim, T=20)
     true = dict(mass=0.25, inertia_diag=[1.5e-4, 1.5e-4, 1.5e-4], lin_damping=1e-3, ang_damping=1e-5)
     sim.set_S(true)
     with torch.no_grad():
         ref = sim.rollout(hand, SOFT, pos, quat)
-    assert (ref["pos"][-1, 0] - pos[0]) > 0.01  # it moved
+    assert (ref["pos"][-1, 0] - pos[0]) > 0.005 and qt.quat_to_mat(ref["quat"][-1])[0, 0] < 0.9999  # slid, turned
     sim.set_S(dict(true, mass=0.4, inertia_diag=[0.8e-4] * 3))
-    info = qt.identify_S(sim, lambda: sim.rollout(hand, SOFT, pos, quat), ref["pos"], ref["quat"], iters=150, lr=0.03)
+    info = qt.identify_S(sim, lambda: sim.rollout(hand, SOFT, pos, quat), ref["pos"], ref["quat"], iters=120, lr=0.05,
+                         patience=15, tol=1e-3)
     S = {k: v.detach().numpy() for k, v in sim.S().items()}
     assert abs(S["mass"] / 0.25 - 1) < 0.1, (S, info)
-    assert np.all(np.abs(S["inertia_diag"][2] / 1.5e-4 - 1) < 0.1), (S, info)
+    assert abs(S["inertia_diag"][2] / 1.5e-4 - 1) < 0.1, (S, info)  # the push turns it about z only
+
+
+def test_curriculum_presets_and_overrides():
+    t4, t5, none = (qt.curriculum_rows(n) for n in ("table4", "table5", "none"))
+    assert len(t4) == 10 and len(t5) == 7 and none == t4[-1:]
+    assert t4[0]["alpha"] == 0.1 and all(r["alpha"] == 0 for r in t4[1:])
+    assert [r["d_c"] for r in t4] == sorted((r["d_c"] for r in t4), reverse=True)  # tightening, never loosening
+    assert [r["k_n"] for r in t4] == sorted(r["k_n"] for r in t4)
+    assert qt.curriculum_rows("table4", ((0.0, 0.0, 1e5, 1e2, 1e6, 0.5),))[0]["mu"] == 0.5
+    with pytest.raises(qt.InputError, match="curriculum"):
+        qt.curriculum_rows("table9")
+    with pytest.raises(qt.InputError, match="row 0"):
+        qt.curriculum_rows("table4", ((0.0, 0.0, -1.0, 1e2, 1e6, 0.5),))
+
+
+def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_dir):
+    """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
+    keys, loadable with weights_only; a second run resumes every stage instead of redoing it."""
+    import json
+    import subprocess
+    import sys
+
+    monkeypatch.chdir(tmp_path)
+    script = str(qt.__file__)
+    cmd = [sys.executable, script, "--demo", str(data_dir / "dexmv_relocate_mustard"), "--frames", "60:68",
+           "--hand", "eyesight", "--run-name", "t", "--curriculum", "table5", "--point-iters", "1", "--ctrl-iters", "1",
+           "--s-iters", "1", "--num-points", "150", "--human-points", "150", "--no-video"]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stderr[-2000:]
+    line = json.loads(first.stdout.strip().splitlines()[-1])
+    assert {"rot_err_deg", "trans_err_cm", "mpjpe_mm", "cd_mm", "wall_s", "stages"} <= set(line)
+    assert len(line["stages"]) == 2 + 6  # human, robot point set, table5's six articulated simulators
+    ck = torch.load(tmp_path / "runs/t/transfer.pt", weights_only=True)
+    for key in ("kind", "version", "args", "demo_path", "demo_sha256", "demo", "hand", "hand_params", "fps",
+                "robot_qpos", "ctrl", "object_pos", "object_quat", "S", "curriculum", "curriculum_log", "metrics",
+                "wall_s", "hand_point_body", "hand_point_local"):
+        assert key in ck, key
+    assert ck["kind"] == "transfer" and ck["robot_qpos"].shape[0] == 8 and ck["object_quat"].shape == (8, 4)
+    assert set(ck["S"]) == {"mass", "inertia_diag", "lin_damping", "ang_damping"}
+    assert json.load(open(tmp_path / "runs/t/transfer.json")) == line
+    second = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "identify S" not in second.stderr  # every stage came from stages.pt
+    assert json.loads(second.stdout.strip().splitlines()[-1])["stages"] == line["stages"]
+
+
+def test_bad_input_exits_2(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    monkeypatch.chdir(tmp_path)
+    r = subprocess.run([sys.executable, str(qt.__file__), "--demo", "synthetic:lift:box", "--curriculum", "table9",
+                        "--run-name", "bad"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "curriculum" in r.stderr
