@@ -75,6 +75,9 @@ class Args:
     stiffnesses are whole-hand values (each of P points gets 1/P); row 1 with alpha > 0 is the point-set stage"""
     substeps: int = 1
     """simulator substeps per demo frame (linearly implicit, so 1 is stable at the stiffest row)"""
+    init_velocity: str = "rest"
+    """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
+    the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
     sdf_spacing: float = 0.004
     """object SDF grid spacing [m]"""
     contact_smoothing: float = 5e-4
@@ -471,11 +474,38 @@ def _object_demo(fps, kp, hand_points, R_obj, t_obj, vertices, faces, source, pa
     def to_world(p):
         return ((p - o) @ R_ws.T).astype(np.float32)
 
-    return Demo(fps=fps, hand_keypoints=to_world(kp),
-                hand_points=None if hand_points is None else to_world(hand_points), object_pos=to_world(t_obj),
-                object_quat=mat_to_quat_np(R_ws @ R_obj).astype(np.float32),
-                object_vertices=vertices.astype(np.float32), object_faces=faces.astype(np.int32), source=source,
-                path=path)
+    return as_right_hand(Demo(fps=fps, hand_keypoints=to_world(kp),
+                              hand_points=None if hand_points is None else to_world(hand_points),
+                              object_pos=to_world(t_obj), object_quat=mat_to_quat_np(R_ws @ R_obj).astype(np.float32),
+                              object_vertices=vertices.astype(np.float32), object_faces=faces.astype(np.int32),
+                              source=source, path=path))
+
+
+def left_hand_fraction(keypoints: np.ndarray) -> float:
+    """Share of frames whose keypoints are a left hand: a right hand's fingertips curl toward -z of its palm frame
+    (palm_frames: z is the back of a right hand), a left hand's toward +z."""
+    curl = np.einsum("tji,tkj->tki", palm_frames(keypoints), keypoints[:, [8, 12, 16, 20]] - keypoints[:, :1])
+    return float((curl[..., 2].mean(1) > 0.01).mean())
+
+
+def as_right_hand(demo: Demo) -> Demo:
+    """Every robot hand here is a right hand: a clip of a left hand (the TACO sample is one, although its source says
+    right) is mirrored across the world's y = 0 plane as a whole — hand, object poses and object mesh — which keeps
+    z up, the support under the object and the physics of the scene, and turns the hand into a right one."""
+    if left_hand_fraction(demo.hand_keypoints) <= 0.5:
+        return demo
+    flip = np.array([1.0, -1.0, 1.0], np.float32)
+    fields = dict(demo.__dict__, hand_keypoints=demo.hand_keypoints * flip,
+                  source=demo.source + "; left hand mirrored across world y = 0 into a right hand")
+    if demo.hand_points is not None:
+        fields["hand_points"] = demo.hand_points * flip
+    if demo.object_pos is not None:
+        R = quat_to_mat_np(demo.object_quat.astype(np.float64))
+        fields.update(object_pos=demo.object_pos * flip,
+                      object_quat=mat_to_quat_np(flip[:, None] * R * flip).astype(np.float32),
+                      object_vertices=demo.object_vertices * flip,
+                      object_faces=np.ascontiguousarray(demo.object_faces[:, ::-1]))
+    return Demo(**fields)
 
 
 def _numbered(folder: str, prefix: str) -> dict[int, str]:
@@ -610,8 +640,9 @@ def _convert_mediapipe(path: str, frames: list) -> Demo:
     so nothing defines gravity)."""
     for i, f in enumerate(frames):
         _check_array(f"{path}[{i}]", "landmarks", f, (21, 3), "f")
-    return Demo(fps=MEDIAPIPE_FPS, hand_keypoints=np.stack(frames).astype(np.float32),
-                source=f"mediapipe:{os.path.basename(path)} (fps {MEDIAPIPE_FPS:g} assumed, source frame)", path=path)
+    source = f"mediapipe:{os.path.basename(path)} (fps {MEDIAPIPE_FPS:g} assumed, source frame)"
+    return as_right_hand(Demo(fps=MEDIAPIPE_FPS, hand_keypoints=np.stack(frames).astype(np.float32), source=source,
+                              path=path))
 
 
 def _need_mano(path: str, dataset: str, mano_dir: str | None, flat_hand_mean: bool):
@@ -2446,7 +2477,9 @@ class TransferProblem:
         self.ref_pos = torch.as_tensor(demo.object_pos, dtype=f64)
         self.ref_quat = torch.as_tensor(demo.object_quat, dtype=f64)
         self.ref_kp = torch.as_tensor(demo.hand_keypoints, dtype=f64)
-        self.vel0, self.angvel0 = demo_velocity(demo)
+        if args.init_velocity not in ("rest", "demo"):
+            raise InputError(f"--init-velocity: 'rest' or 'demo', got {args.init_velocity!r}")
+        self.vel0, self.angvel0 = demo_velocity(demo) if args.init_velocity == "demo" else (None, None)
 
     def simulate(self, pts: torch.Tensor, row: dict) -> dict:
         return self.sim.rollout(pts, row, self.ref_pos[0], self.ref_quat[0], self.vel0, self.angvel0)
@@ -2510,7 +2543,7 @@ def _save_atomic(obj: dict, path: str) -> None:
 
 
 def _S_plain(sim: QuasiSim) -> dict:
-    return {k: (v.detach().tolist() if v.dim() else float(v)) for k, v in sim.S().items()}
+    return {k: (v.detach().tolist() if v.dim() else float(v.detach())) for k, v in sim.S().items()}
 
 
 def run_transfer(args: Args, demo: Demo) -> dict:
@@ -2521,7 +2554,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
     t_start = time.time()
     if args.hand not in HAND_NAMES:
         raise InputError(f"--hand: unknown hand {args.hand!r} (choose from {', '.join(HAND_NAMES)})")
-    for name in ("substeps", "num_points", "human_points"):
+    for name in ("substeps", "num_points", "human_points", "threads"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     torch.manual_seed(args.seed)
@@ -2565,10 +2598,10 @@ def run_transfer(args: Args, demo: Demo) -> dict:
 
     try:
         # ---- stage 1: the human hand and its point set ----
-        human, q_h0, fit_info = fit_human_hand(demo.hand_keypoints)
-        fk_h = TorchFK(human)
-        body_h, local_h = sample_surface_points(human, args.human_points, seed=args.seed)
         if "human" not in state["done"]:
+            human, q_h0, fit_info = fit_human_hand(demo.hand_keypoints)
+            fk_h = TorchFK(human)
+            body_h, local_h = sample_surface_points(human, args.human_points, seed=args.seed)
             q = torch.as_tensor(q_h0, dtype=f64).clone().requires_grad_(True)
             act = torch.zeros(T, args.human_points, 3, dtype=f64, requires_grad=True)
             opt_log = {}

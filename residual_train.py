@@ -9,6 +9,23 @@ Writes runs/<run>/residual.pt, the input of mpc_track.py.
 
 Honest physics: in both target simulators the object is a free rigid body moved only by contact and gravity; the hand
 moves only through position actuators (finite force limits) on its joints, the six virtual root joints included.
+
+Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual.sh):
+- One scene description: the hand's MjSpec + object + table is compiled once; PyBullet gets a URDF generated from that
+  compiled MjModel (bodies with several joints become chains of near-massless links; capsules = cylinder + 2 spheres;
+  meshes written as OBJ) and the hand's MuJoCo position actuators re-implemented as joint torques each physics step.
+  Keypoints and body frames agree to 1e-6 m at random poses (tests). Not reproduced in PyBullet: MuJoCo's armature
+  (added to the link inertia instead), tendon couplings (Shadow's distal joints follow J1 only in MuJoCo), hand
+  self-collision, soft-contact parameters.
+- Object collision: one convex hull by default. CoACD (--object-collision coacd) gives 2 parts for the mustard
+  bottle (657 vs 699 cm^3, the bottle is nearly convex) at 25 s build vs 0.1 s, with the same replay errors in MuJoCo.
+- Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
+  (ResidualConfig; --seed-sizes for the seed's). The quasi simulator's contact stays QuasiSim's; CorrectedSim repeats
+  its rollout loop to add a wrench recomputed from the state each frame.
+- Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
+  q_{t+1} in the target simulator), since the target simulator gives no gradients.
+- torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
+  on the shared machine).
 """
 
 from __future__ import annotations
@@ -152,15 +169,11 @@ def object_collision_parts(vertices: np.ndarray, faces: np.ndarray, method: str,
     return [(np.asarray(h.vertices, np.float64), np.asarray(h.faces, np.int32)) for h in hulls]
 
 
-def _hand_spec(hand) -> mujoco.MjSpec:
-    return qt.hand_spec(hand) if hasattr(qt, "hand_spec") else mujoco.MjSpec.from_string(hand.spec_xml)
-
-
 def build_scene_spec(hand, demo, phys: Physics) -> tuple[mujoco.MjSpec, dict]:
     """MuJoCo description of the whole scene: the hand as loaded, the object (free body, convex collision pieces
     from its mesh, mass phys.object_mass) at its frame-0 pose, a table whose top touches the object's lowest point
     at frame 0, gravity. Both simulators are built from this one description."""
-    spec = _hand_spec(hand)
+    spec = qt.hand_spec(hand)
     spec.modelname = "target_scene"
     spec.option.gravity = [0.0, 0.0, -9.81]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -971,6 +984,21 @@ class CorrectedSim(torch.nn.Module):
         self.row = row if row is not None else qs.table_row
         self.fps = qs.fps
 
+    def set_hand(self, fk, point_body: torch.Tensor, point_local: torch.Tensor, ct_subset: torch.Tensor) -> None:
+        """The hand's FK and point set (transfer.pt's), and the subset the control transformation sees."""
+        self.fk, self.point_body, self.point_local, self.ct_subset = fk, point_body, point_local, ct_subset
+
+    def pd_targets(self, q_plan: torch.Tensor, obj_pos: torch.Tensor, obj_quat: torch.Tensor) -> torch.Tensor:
+        """Target-simulator PD targets (T, nu) for a planned hand trajectory (T, nq) along a planned object
+        trajectory (T, 3), (T, 4), in replay's convention: ctrl[0] = start targets, ctrl[t+1] = the control
+        transformation of (q_t, q_{t+1})."""
+        sub = self.ct_subset
+        pts = self.fk.transform_points(q_plan[:-1], self.point_body[sub], self.point_local[sub])
+        obj = object_points_world(self.qs, obj_pos[:-1], obj_quat[:-1])
+        pose = torch.cat([obj_pos[:-1], obj_quat[:-1]], -1)
+        step = self.control(q_plan[:-1], q_plan[1:], pts, obj, pose)
+        return torch.cat([q_plan[:1, self.control.actuated], step])
+
     def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
                 use_residual: bool = True, share: int | None = None) -> dict:
         """share: the point count the contact stiffness is shared over when hand_points is a culled subset."""
@@ -1079,14 +1107,7 @@ def object_points_world(qs, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tens
 
 
 def target_ctrl(st: Stage3, q_plan: torch.Tensor, obj_pos, obj_quat) -> torch.Tensor:
-    """PD targets (T, nu) for a planned hand trajectory (T, nq) along a planned object trajectory (T, 3), (T, 4):
-    ctrl[0] = start targets, ctrl[t+1] = control transformation of (q_t, q_{t+1})."""
-    pts = st.fk.transform_points(q_plan[:-1], st.point_body[st.ct_subset], st.point_local[st.ct_subset])
-    obj = object_points_world(st.qs, obj_pos[:-1], obj_quat[:-1])
-    pose = torch.cat([obj_pos[:-1], obj_quat[:-1]], -1)
-    step = st.corrected.control(q_plan[:-1], q_plan[1:], pts, obj, pose)
-    first = q_plan[:1, st.corrected.control.actuated]
-    return torch.cat([first, step])
+    return st.corrected.pd_targets(q_plan, obj_pos, obj_quat)
 
 
 def _quat_err(q, ref):
@@ -1222,7 +1243,9 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     local = torch.as_tensor(transfer["hand_point_local"], dtype=torch.float64)
     g = torch.Generator().manual_seed(args.seed)
     subset = torch.randperm(len(body), generator=g)[:args.control.hand_points]
-    return Stage3(hand=hand, demo=demo, sim=sim, qs=qs, fk=qt.TorchFK(hand), point_body=body, point_local=local,
+    fk = qt.TorchFK(hand)
+    corrected.set_hand(fk, body, local, subset)
+    return Stage3(hand=hand, demo=demo, sim=sim, qs=qs, fk=fk, point_body=body, point_local=local,
                   ct_subset=subset, row=corrected.row, corrected=corrected,
                   q_init=torch.as_tensor(transfer["robot_qpos"], dtype=torch.float64))
 
@@ -1365,7 +1388,8 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     with torch.no_grad():
         q_final = qt.project_qpos(st.hand, q_plan)
         ctrl = target_ctrl(st, q_final, obj_pos, obj_quat).numpy()
-    return dict(ctrl=ctrl, q_plan=q_final.numpy(), timing=dict(timing, **cpu), history=history, buffer=buf)
+    return dict(ctrl=ctrl, q_plan=q_final.numpy(), object_plan=dict(pos=obj_pos, quat=obj_quat),
+                timing=dict(timing, **cpu), history=history, buffer=buf)
 
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
@@ -1410,7 +1434,7 @@ def demo_of(transfer: dict, path: str):
 
 def load_corrected_sim(residual_path: str) -> CorrectedSim:
     """The corrected quasi simulator of a residual.pt: QuasiSim with the identified S on the target scene's table,
-    the residual networks and the control transformation (CorrectedSim.control), ready for rollout()."""
+    the residual networks and the control transformation, ready for rollout() and pd_targets()."""
     ck = torch.load(residual_path, weights_only=True)
     if ck.get("kind") != "residual":
         raise qt.InputError(f"{residual_path} is not a residual.pt")
@@ -1425,7 +1449,10 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
     control = ControlTransform(ControlConfig(**ctc["config"]), ctc["nq"], ctc["actuated"].numpy(),
                                ctc["ctrl_scale"].numpy()).double()
     control.load_state_dict(ctc["state_dict"])
-    return CorrectedSim(qs, residual, control, qc["row"])
+    cs = CorrectedSim(qs, residual, control, qc["row"])
+    h = ck["hand"]
+    cs.set_hand(qt.TorchFK(qt.load_hand(h["name"], **h["params"])), h["point_body"], h["point_local"], h["ct_subset"])
+    return cs
 
 
 # ==== MAIN ====
@@ -1483,6 +1510,9 @@ def main(args: Args) -> dict:
                                      nq=sim.nq_hand, actuated=torch.as_tensor(qt.hand_actuated_joints(hand)),
                                      ctrl_scale=torch.as_tensor(ctrl_scale_of(sim.model))),
               ctrl=torch.as_tensor(res["ctrl"]), q_plan=torch.as_tensor(res["q_plan"]), S=S,
+              object_plan={k: torch.as_tensor(v) for k, v in res["object_plan"].items()},
+              hand=dict(name=hand.name, params=hand.params, point_body=st.point_body, point_local=st.point_local,
+                        ct_subset=st.ct_subset),
               quasi=dict(vertices=torch.as_tensor(demo.object_vertices), faces=torch.as_tensor(demo.object_faces),
                          fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
                          sdf_spacing=float(st.qs.sdf["spacing"])),

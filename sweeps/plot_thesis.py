@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 @dataclass
 class Args:
-    sweep: str
+    sweep: tyro.conf.Positional[str]
     """folder holding the sweep's run folders (e.g. runs/thesis_obs)"""
     tags: list[str] = field(default_factory=lambda: ["charts/mean_reward", "charts/success_rate"])
     """TensorBoard scalars to plot, one PNG each"""

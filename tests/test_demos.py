@@ -320,3 +320,19 @@ def test_unknown_inputs_exit_2(tmp_path):
             (tmp_path / "x.txt").write_text("hi")
         code, err = _run_main(demo=spec)
         assert code == 2 and needle in err, (spec, err)
+
+
+def test_left_hand_clip_is_mirrored_into_a_right_hand_consistently():
+    """A left-hand clip (the DexMV clip mirrored by hand) comes back as the original right hand, and the object's
+    world-space surface follows the same reflection, so hand-object contact is preserved."""
+    right = _real("dexmv")
+    flip = np.array([1.0, -1.0, 1.0], np.float32)
+    left = qt.Demo(**dict(right.__dict__, hand_keypoints=right.hand_keypoints * flip))
+    assert qt.left_hand_fraction(right.hand_keypoints) < 0.05
+    assert qt.left_hand_fraction(left.hand_keypoints) > 0.95
+    mirrored = qt.as_right_hand(left)
+    np.testing.assert_allclose(mirrored.hand_keypoints, right.hand_keypoints)
+    qt.validate_demo(mirrored)
+    world = _posed_vertices(mirrored)
+    np.testing.assert_allclose(world, _posed_vertices(right) * flip, atol=1e-5)
+    assert qt.left_hand_fraction(_real("taco").hand_keypoints) < 0.05  # the TACO sample is a left hand, mirrored

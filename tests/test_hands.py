@@ -99,6 +99,22 @@ def test_torch_fk_matches_mujoco(hand):
         np.testing.assert_allclose(sites[i], [d.site(s).xpos for s in hand.keypoint_sites], atol=1e-5)
 
 
+def test_site_jacobian_matches_mujoco(hand):
+    m = qt.hand_model(hand)
+    d = mujoco.MjData(m)
+    q = random_q(hand, 4, seed=12)
+    x, jac = qt.TorchFK(hand).site_jacobian(torch.as_tensor(q), hand.keypoint_sites)
+    for i in range(len(q)):
+        d.qpos[:] = q[i]
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        for k, s in enumerate(hand.keypoint_sites):
+            want = np.zeros((3, m.nv))
+            mujoco.mj_jacSite(m, d, want, None, m.site(s).id)
+            np.testing.assert_allclose(jac[i, k].numpy(), want, atol=1e-9)
+            np.testing.assert_allclose(x[i, k].numpy(), d.site(s).xpos, atol=1e-9)
+
+
 def test_torch_fk_is_differentiable():
     hand = qt.load_hand("human")
     fk = qt.TorchFK(hand)

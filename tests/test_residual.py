@@ -16,6 +16,16 @@ import residual_train as rt
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """The quasi simulator is many small ops: on a shared 2-core machine extra torch threads only contend
+    (residual_train.main sets the same)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def hand():
     """The EyeSight hand (capsules and a box): small and quick to simulate."""
@@ -236,6 +246,7 @@ def push_transfer(hand, T=12):
                 object_pos=np.stack([ox, np.zeros(T), np.full(T, 0.05)], 1).astype(np.float32),
                 object_quat=np.tile([1.0, 0, 0, 0], (T, 1)).astype(np.float32),
                 object_vertices=box.vertices.astype(np.float32), object_faces=box.faces.astype(np.int32))
+    demo = {k: torch.as_tensor(v) for k, v in demo.items()}  # a checkpoint holds tensors (weights_only loading)
     return dict(kind="transfer", version=1, args={}, demo_path="push", demo=demo, hand="eyesight", hand_params={},
                 fps=30.0, robot_qpos=torch.as_tensor(q), ctrl=torch.as_tensor(rt.qt.hand_ctrl(hand, q)),
                 S={k: v.detach() for k, v in qs.S().items()}, curriculum=[], hand_point_body=body,
@@ -306,6 +317,10 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
     pts = torch.zeros(3, 5, 3, dtype=torch.float64) + torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
     roll = cs.rollout(pts, None, torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
     assert roll["pos"].shape == (3, 3) and torch.isfinite(roll["pos"]).all()
+    # the saved control transformation reproduces the checkpoint's refined controls
+    with torch.no_grad():
+        ctrl = cs.pd_targets(ck["q_plan"], ck["object_plan"]["pos"], ck["object_plan"]["quat"])
+    torch.testing.assert_close(ctrl, ck["ctrl"])
 
 
 def test_bad_transfer_is_input_error(tmp_path):
