@@ -304,14 +304,10 @@ def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim, residual: dic
             raise InputError("--planner gradient --model residual needs --residual (or use --model base)")
         corrected = rt.load_corrected_sim(args.residual)
         roll, row = corrected.rollout, corrected.row
-        # the control transformation sees the hand-point subset it was trained on (residual_train.build_stage3)
-        g = torch.Generator().manual_seed(int(residual["args"]["seed"]))
-        subset = torch.randperm(len(body), generator=g)[: int(residual["control_transform"]["config"]["hand_points"])]
 
         def control(q_now, q_next, obj_pos, obj_quat):
-            pts = fk.transform_points(q_now, body[subset], local[subset])
-            obj = rt.object_points_world(corrected.qs, obj_pos, obj_quat)
-            return corrected.control(q_now, q_next, pts, obj, torch.cat([obj_pos, obj_quat]))
+            plan = torch.stack([q_now, q_next])
+            return corrected.pd_targets(plan, obj_pos.expand(2, 3), obj_quat.expand(2, 4))[1]
     else:
         st = rt.build_stage3(transfer, hand, demo, sim, rt.Args())
         roll, row = st.qs.rollout, st.row

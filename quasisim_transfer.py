@@ -1926,13 +1926,18 @@ def compute_metrics(demo: Demo, object_pos=None, object_quat=None, robot_keypoin
 # damping enter a 6x6 solve per substep), which is what keeps k_n = 4e6 stable at a few substeps per 30 fps frame.
 
 CURRICULUM_COLUMNS = ("alpha", "d_c", "k_n", "k_d", "k_f", "mu")
-# Seed Tables 4 and 5 (alpha, d_c [m], k_n, k_d, k_f), with whole-hand stiffness (see above) and mu = 1.
-# The seed's mu = 10 is not kept: with a kinematic hand squeezing harder is free, so a large mu only hides slip.
+# Seed Tables 4 and 5 (alpha, d_c [m], k_n, k_d, k_f), as whole-hand stiffness (see above), with mu = 1 and k_n
+# scaled by K_N_SCALE. Measured on the DexMV mustard window 50:110 (human and Shadow point sets after stage 1-2, no
+# optimisation): at the seed's k_n the long-range rows push the bottle out of a one-sided grasp and tip it over
+# (translation error 25 / 20 cm, human / Shadow); at k_n / 10, 19 / 12 cm; at k_n / 100, 3.8 / 3.5 cm, because
+# friction (k_f unchanged) then carries the object with the hand instead. The seed's mu = 10 is not kept: with a
+# kinematic hand squeezing harder is free, so a large mu only hides slip. The table is always TABLE_ROW (unscaled).
+K_N_SCALE = 0.01
 _T4_DC = (0.1, 0.1, 0.05, 0.03, 0.025, 0.02, 0.015, 0.01, 0.0, 0.0)
-_T4_KN = (4e4, 4e4, 8e4, 1e5, 2e5, 3e5, 3.5e5, 4e5, 4e6, 4e6)
+_T4_KN = tuple(K_N_SCALE * k for k in (4e4, 4e4, 8e4, 1e5, 2e5, 3e5, 3.5e5, 4e5, 4e6, 4e6))
 _T4_KF = (1e5, 1e5, 2e5, 4e5, 5e5, 6e5, 8e5, 1e6, 1e7, 1e7)
 _T5_DC = (0.1, 0.1, 0.05, 0.02, 0.01, 0.0, 0.0)
-_T5_KN = (4e4, 4e4, 8e4, 3e5, 4e5, 4e6, 4e6)
+_T5_KN = tuple(K_N_SCALE * k for k in (4e4, 4e4, 8e4, 3e5, 4e5, 4e6, 4e6))
 _T5_KF = (1e5, 1e5, 2e5, 6e5, 1e6, 1e7, 1e7)
 
 
@@ -1943,6 +1948,7 @@ def _seed_table(d_c, k_n, k_f) -> tuple:
 
 CURRICULA = {"table4": _seed_table(_T4_DC, _T4_KN, _T4_KF), "table5": _seed_table(_T5_DC, _T5_KN, _T5_KF)}
 CURRICULA["none"] = CURRICULA["table4"][-1:]
+TABLE_ROW = dict(alpha=0.0, d_c=0.0, k_n=4e6, k_d=1e3, k_f=1e7, mu=1.0)  # shared out over the object's hull points
 
 
 def curriculum_rows(name: str, table=None) -> list[dict]:
@@ -2119,7 +2125,7 @@ class QuasiSim(torch.nn.Module):
         self.fps, self.substeps, self.gravity = float(fps), int(substeps), float(gravity)
         self.dt = 1.0 / (self.fps * self.substeps)
         self.table_z = table_z
-        self.table_row = table_row or dict(zip(CURRICULUM_COLUMNS, CURRICULA["table4"][-1], strict=True))
+        self.table_row = table_row or TABLE_ROW
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
         vals = np.concatenate([self.sdf["values"][..., None], self.sdf["grad"]], -1)
@@ -2471,7 +2477,7 @@ class TransferProblem:
         R0 = quat_to_mat_np(demo.object_quat[0])
         self.table_z = float((demo.object_vertices @ R0.T + demo.object_pos[0])[:, 2].min())
         self.sim = QuasiSim(demo.object_vertices, demo.object_faces, fps=demo.fps, substeps=args.substeps,
-                            table_z=self.table_z, table_row=self.rows[-1], density=args.object_density,
+                            table_z=self.table_z, density=args.object_density,
                             sdf_spacing=args.sdf_spacing, contact_smoothing=args.contact_smoothing, seed=args.seed)
         f64 = torch.float64
         self.ref_pos = torch.as_tensor(demo.object_pos, dtype=f64)

@@ -94,8 +94,9 @@ class Args:
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
     lr: float = 1e-4
     """RAdam learning rate of the residual networks (seed 1e-4)"""
-    lr_S: float = 1e-2
-    """learning rate of the quasi simulator's parameters S (log-space), identified with the residual; 0 keeps S"""
+    lr_S: float = 0.0
+    """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
+    0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
     ct_steps: int = 100
     """control-transformation steps per iteration (minibatches of buffer transitions)"""
     ct_batch: int = 256

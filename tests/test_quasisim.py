@@ -29,7 +29,7 @@ def far_hand(T):
     return torch.full((T, 1, 3), 1.0, dtype=torch.float64)
 
 
-def squeeze_hand(T, lift=0.05, depth=0.0002):
+def squeeze_hand(T, lift=0.05, depth=0.005):
     """Two fingertip pads (3x3 points, 1 cm square) pressing opposite faces of the box `depth` deep, holding still for
     T/4 frames (the grasp settles), then rising by `lift`. (Two single points would let the box spin about them.)"""
     g = torch.linspace(-0.005, 0.005, 3, dtype=torch.float64)
@@ -111,8 +111,8 @@ def test_squeeze_lifts_with_friction_and_slips_without(mu, lifted):
     pos, quat = rest_pose(sim)
     hand = squeeze_hand(40)
     row = dict(STIFF, mu=mu)
-    # the pads are 18 of a 1,000-point hand: each point carries 1/1000 of the whole-hand stiffness (squeeze ~30 N;
-    # friction 30 mu N against a weight of 0.85 N)
+    # the pads are 18 of a 1,000-point hand: each point carries 1/1000 of the whole-hand stiffness (squeeze ~4 N;
+    # friction 4 mu N against a weight of 0.85 N)
     rise = sim.rollout(hand, row, pos, quat, cull=False, share=1000)["pos"][-1, 2] - pos[2]
     if lifted:
         assert rise > 0.9 * 0.05
