@@ -20,8 +20,12 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
 - Object collision: one convex hull by default. CoACD (--object-collision coacd) gives 2 parts for the mustard
   bottle (657 vs 699 cm^3, the bottle is nearly convex) at 25 s build vs 0.1 s, with the same replay errors in MuJoCo.
 - Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
-  (ResidualConfig; --seed-sizes for the seed's). The quasi simulator's contact stays QuasiSim's; CorrectedSim repeats
-  its rollout loop to add a wrench recomputed from the state each frame.
+  (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training
+  window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
+  quasi simulator's contact stays QuasiSim's; CorrectedSim repeats its rollout loop to add a wrench recomputed from
+  the state each frame. Measured world-model gain is modest: on held-out 10-frame DexMV transitions in MuJoCo the
+  residual cuts the final error by 14-20 % after 100-150 steps (not the 30 % asked for), and identifying S at the
+  same time (--lr-S) made held-out errors worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
@@ -90,14 +94,16 @@ class Args:
     """replay buffer length in frame transitions (seed 1,024)"""
     window: int = 19
     """world-model training rollout length in frames (seed 19)"""
-    fit_steps: int = 40
+    fit_steps: int = 100
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
-    lr: float = 1e-4
-    """RAdam learning rate of the residual networks (seed 1e-4)"""
+    lr: float = 3e-3
+    """RAdam learning rate of the residual networks. The seed's 1e-4 (over ~20 GPU-hours) does not move them in this
+    budget: RAdam's rectified warm-up keeps early steps small (measured on DexMV: 1e-4 changes nothing in 80 steps;
+    3e-3 cuts the held-out 10-frame error by 15-20 % in 100 steps, still falling)"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
-    ct_steps: int = 100
+    ct_steps: int = 50
     """control-transformation steps per iteration (minibatches of buffer transitions)"""
     ct_batch: int = 256
     """control-transformation minibatch size"""
@@ -1222,7 +1228,7 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
         writer.add_scalar("ctrl/loss", losses[-1], step0 + k)
         writer.add_scalar("ctrl/rot_err_deg", float(rot_deg.mean()), step0 + k)
     return {"first": losses[0], "last": losses[-1], "rot_err_deg": float(rot_deg.mean()),
-            "trans_err_cm": float(100 * (out["pos"] - ref_pos).norm(dim=-1).mean()),
+            "trans_err_cm": float(100 * (out["pos"].detach() - ref_pos).norm(dim=-1).mean()),
             "object_pos": out["pos"].detach(), "object_quat": out["quat"].detach()}
 
 
