@@ -304,6 +304,7 @@ class LiftVec:
         # curriculum-controlled sampling: offsets up to pos_range, sides in [size_min, size_range[1]]
         self.pos_range = box_pos_range if self.randombox else 0.0
         self.size_min = self.size_range[0] if self.randombox else box_size
+        self.size_max = self.size_range[1] if self.randombox else box_size
         self.rng = np.random.default_rng(seed)
         self.models: dict[int, mujoco.MjModel] = {}
         m = self.model_for(box_size)
@@ -351,7 +352,7 @@ class LiftVec:
 
     def reset_envs(self, idx: np.ndarray) -> None:
         for i in idx:
-            size = self.rng.uniform(self.size_min, self.size_range[1]) if self.randombox else self.box_size
+            size = self.rng.uniform(self.size_min, self.size_max) if self.randombox else self.box_size
             m = self.model_for(size)
             size = m.geom_size[m.geom("block").id, 0] * 2
             off = self.rng.uniform(-self.pos_range, self.pos_range, 2) if self.randombox else np.zeros(2)
@@ -496,37 +497,42 @@ gym.register(id="EyesightLift-v0", entry_point=EyesightLiftEnv, max_episode_step
 
 
 class Curriculum:
-    """Block sampling ranges over training (needs randombox). progressive: thesis eq. 4.5, both ranges scaled by
-    min(1, k / (alpha K)); success: eq. 4.7, after an iteration whose success rate exceeds the threshold the block
-    may be smaller (s_min lowered by delta_s) and spawn farther (d raised by delta_d)."""
+    """Block sampling ranges over training (needs randombox). Level 0 is the fixed nominal block, level 1 the full
+    randombox range: spawn offsets up to d, sides from s_min to s_max, where d grows from 0 to box_pos_range and
+    [s_min, s_max] widens from the nominal side to box_size_range (the thesis shrinks the block from large; we widen
+    around the nominal block, the task that is learnt first). progressive: eq. 4.5, the level is min(1, k/(alpha K));
+    success: eq. 4.7, the level rises by 1/curriculum_steps (delta_s, delta_d) after an iteration whose success
+    rate exceeds the threshold."""
 
     def __init__(self, kind: str, env: LiftVec, num_iterations: int, alpha: float, threshold: float, steps: int):
-        self.kind, self.env, self.K, self.alpha, self.threshold = kind, env, num_iterations, alpha, threshold
-        self.s_max, self.s_min_limit, self.d_max = env.size_range[1], env.size_range[0], env.pos_range_max
-        self.delta_s, self.delta_d = (self.s_max - self.s_min_limit) / steps, self.d_max / steps
+        self.kind, self.env, self.K, self.alpha, self.threshold, self.steps = kind, env, num_iterations, alpha, \
+            threshold, steps
+        self.nominal, self.size_range, self.d_max = env.box_size, env.size_range, env.pos_range_max
+        self.f = 0.0
         if kind != "none":
-            self.set(0.0, self.s_max)
+            self.set_level(0.0)
 
-    def set(self, d: float, s_min: float) -> None:
-        self.env.pos_range, self.env.size_min = d, s_min
+    def set_level(self, f: float) -> None:
+        self.f = min(1.0, max(0.0, f))
+        lo, hi = self.size_range
+        self.env.pos_range = self.d_max * self.f
+        self.env.size_min = self.nominal - (self.nominal - lo) * self.f
+        self.env.size_max = self.nominal + (hi - self.nominal) * self.f
 
     def update(self, k: int, success_rate: float | None) -> None:
         """Called after PPO iteration k (1-based) with that iteration's success rate."""
         if self.kind == "progressive":
-            f = min(1.0, k / (self.alpha * self.K))
-            self.set(self.d_max * f, self.s_max - (self.s_max - self.s_min_limit) * f)
+            self.set_level(k / (self.alpha * self.K))
         elif self.kind == "success" and success_rate is not None and success_rate > self.threshold:
-            self.set(min(self.d_max, self.env.pos_range + self.delta_d),
-                     max(self.s_min_limit, self.env.size_min - self.delta_s))
+            self.set_level(self.f + 1.0 / self.steps)
 
     def level(self) -> float:
         """0 = fixed block, 1 = the full randombox range."""
-        if self.d_max <= 0:
-            return 1.0
-        return float(self.env.pos_range / self.d_max)
+        return self.f if self.kind != "none" else 1.0
 
     def state(self) -> dict:
-        return dict(pos_range=float(self.env.pos_range), size_min=float(self.env.size_min))
+        return dict(level=self.f, pos_range=float(self.env.pos_range), size_min=float(self.env.size_min),
+                    size_max=float(self.env.size_max))
 
 
 # ==== AGENT ====
@@ -724,7 +730,7 @@ def train(args: Args) -> dict:
         optimizer.load_state_dict(ckpt["optimizer"])
         obs_rms.load_state_dict(ckpt["obs_rms"])
         ret_rms.load_state_dict(ckpt["ret_rms"])
-        curriculum.set(ckpt["curriculum"]["pos_range"], ckpt["curriculum"]["size_min"])
+        curriculum.set_level(ckpt["curriculum"]["level"])
         start_iter, global_step = ckpt["iteration"] + 1, ckpt["global_step"]
     writer = SummaryWriter(str(run_dir))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in
@@ -848,6 +854,7 @@ def train(args: Args) -> dict:
         writer.add_scalar("curriculum/level", curriculum.level(), global_step)
         writer.add_scalar("curriculum/pos_range", env.pos_range, global_step)
         writer.add_scalar("curriculum/size_min", env.size_min, global_step)
+        writer.add_scalar("curriculum/size_max", env.size_max, global_step)
         writer.add_scalar("charts/SPS", sps, global_step)
         writer.add_scalar("losses/value_loss", v_loss.item(), global_step)
         writer.add_scalar("losses/policy_loss", pg_loss.item(), global_step)
@@ -864,7 +871,7 @@ def train(args: Args) -> dict:
     env.close()
     checkpoint(iteration)
     # the evaluation env is new, so it samples the full randombox range whatever level the curriculum reached
-    reached = dict(kind=args.curriculum, level=curriculum.level(), **curriculum.state())
+    reached = dict(kind=args.curriculum, **curriculum.state())
     res = evaluate(agent, obs_rms, args, args.eval_episodes, args.seed + 10_000,
                    run_dir / "videos" if args.capture_video else None)
     res.update(sps=(global_step - steps_at_start) / wall, env_steps=int(global_step), wall_s=wall,

@@ -24,8 +24,8 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
   quasi simulator's contact stays QuasiSim's; CorrectedSim repeats its rollout loop to add a wrench recomputed from
   the state each frame. Measured world-model gain is modest: on held-out 10-frame DexMV transitions in MuJoCo the
-  residual cuts the final error by 14-20 % after 100-150 steps (not the 30 % asked for), and identifying S at the
-  same time (--lr-S) made held-out errors worse.
+  residual (--lr 3e-3) cuts the final error by 14-20 % after 100-150 steps on one buffer and makes rotation 34 %
+  worse on another (not the 30 % cut asked for), and identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
@@ -96,10 +96,10 @@ class Args:
     """world-model training rollout length in frames (seed 19)"""
     fit_steps: int = 100
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
-    lr: float = 3e-3
-    """RAdam learning rate of the residual networks. The seed's 1e-4 (over ~20 GPU-hours) does not move them in this
-    budget: RAdam's rectified warm-up keeps early steps small (measured on DexMV: 1e-4 changes nothing in 80 steps;
-    3e-3 cuts the held-out 10-frame error by 15-20 % in 100 steps, still falling)"""
+    lr: float = 1e-4
+    """RAdam learning rate of the residual networks (seed 1e-4). In this budget 1e-4 barely moves them (RAdam's
+    rectified warm-up keeps early steps small); 3e-3 learns but does not generalise reliably: held-out 10-frame
+    DexMV error -14..-20 % on a kinematic-retarget buffer, yet rotation +34 % on quasisim_transfer's controls"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""

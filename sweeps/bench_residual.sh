@@ -2,7 +2,8 @@
 # Benchmark of stage 3 (residual_train.py, issue 5) on the two real clips with an object (60-frame windows), in
 # MuJoCo and PyBullet: open-loop replay metrics of transfer.pt's controls before / after stage 3, world-model error
 # on held-out 10-frame transitions (analytic quasi simulator vs + residual, and the seed's Fig. 7 shares), stage-3
-# wall-clock and its split; plus, side by side in one process, replay-buffer collection on 1 vs 2 threads.
+# wall-clock and CPU time (the steadier figure on a shared machine) and their split; plus, side by side in one
+# process, replay-buffer collection on 1 vs 2 threads.
 #
 # One job = one clip x simulator -> runs/${PREFIX}__CLIP__SIM/ (residual.pt, result.json, fig7_residual_share.png).
 #   bash sweeps/bench_residual.sh              every job in turn, then the table
@@ -77,7 +78,9 @@ for path in sorted(glob.glob(f"runs/{prefix}__*/result.json")):
                      wm_trans_cut=wm["trans_error_cut"], wm_rot_cut=wm["rot_error_cut"],
                      share_rot=wm["share_rot"], share_trans=wm["share_trans"], stage3_s=t["stage3_s"],
                      collect_s=t["collect_s"], fit_residual_s=t["fit_residual_s"], fit_control_s=t["fit_control_s"],
-                     optimise_controls_s=t["optimise_controls_s"], stage3_vs_3min=t["stage3_s"] / 180.0))
+                     optimise_controls_s=t["optimise_controls_s"], stage3_vs_3min=t["stage3_s"] / 180.0,
+                     stage3_cpu_s=t.get("stage3_cpu_s", float("nan")),
+                     stage3_cpu_vs_3min=t.get("stage3_cpu_s", float("nan")) / 180.0))
 cols = list(rows[0]) if rows else []
 md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
 md += ["| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r.values()) + " |" for r in rows]

@@ -175,17 +175,21 @@ def test_randombox_samples_sizes_and_positions_in_range():
 def test_curricula():
     env = pe.LiftVec(num_envs=2, obs="joint+randombox", nthread=1)
     prog = pe.Curriculum("progressive", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
-    assert env.pos_range == 0.0 and env.size_min == pytest.approx(0.048)
-    prog.update(5, None)
-    assert env.pos_range == pytest.approx(0.015 * 0.5) and env.size_min == pytest.approx(0.048 - 0.016 * 0.5)
+    assert (env.pos_range, env.size_min, env.size_max) == (0.0, 0.04, 0.04)  # level 0: the fixed block
+    prog.update(5, None)  # eq. 4.5: min(1, 5 / (0.1 * 100)) = 0.5
+    assert env.pos_range == pytest.approx(0.0075)
+    assert (env.size_min, env.size_max) == (pytest.approx(0.036), pytest.approx(0.044))
     prog.update(50, None)
-    assert env.pos_range == pytest.approx(0.015) and env.size_min == pytest.approx(0.032)
+    assert env.pos_range == pytest.approx(0.015) and (env.size_min, env.size_max) == (0.032, 0.048)
     succ = pe.Curriculum("success", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
     succ.update(1, 0.5)  # not above the threshold
-    assert succ.level() == 0.0
+    assert succ.level() == 0.0 and env.pos_range == 0.0
+    succ.update(2, 0.51)
+    assert succ.level() == pytest.approx(0.1) and env.pos_range == pytest.approx(0.0015)
     for k in range(12):
-        succ.update(k + 2, 0.9)
-    assert succ.level() == pytest.approx(1.0) and env.size_min == pytest.approx(0.032)
+        succ.update(k + 3, 0.9)
+    assert succ.level() == 1.0 and (env.size_min, env.size_max) == (0.032, 0.048)
+    env.reset(seed=0)
     env.close()
 
 
