@@ -89,7 +89,7 @@ class Args:
     --no-dense-success only at the episode's last step (the thesis's terminal bonus). Episode success is always
     judged at the last step"""
     lift_height: float = 0.08
-    """target point: this far (m) above the block's starting centre"""
+    """target point: this far (m) above the nominal block's starting centre (one fixed point for every episode)"""
     box_size: float = 0.04
     """side (m) of the fixed block"""
     box_size_range: tuple[float, float] = (0.032, 0.048)
@@ -366,7 +366,10 @@ class LiftVec:
             mujoco.mj_getState(m, d, self.state[i], mujoco.mjtState.mjSTATE_FULLPHYSICS)
             self.sens[i] = d.sensordata
             self.env_model[i] = m
-            self.target[i] = (BLOCK_XY[0] + off[0], BLOCK_XY[1] + off[1], size / 2 + self.lift_height)
+            # one designated target point in the world (thesis §3.3), whatever block was spawned: with the palm's
+            # lateral motion disabled, a target above each spawn point is out of reach when the grasp pulls an
+            # off-centre block into the hand (with such targets the success curriculum stalled at offsets of 7.5 mm)
+            self.target[i] = (BLOCK_XY[0], BLOCK_XY[1], self.box_size / 2 + self.lift_height)
             self.cmd[i] = 0.0 if self.controller == "velocity" else PREGRASP[CONTROLLED]
             q = self.state[i, 1:1 + self.nq]
             self.hist[i] = q[CONTROLLED]

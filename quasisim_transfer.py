@@ -2077,6 +2077,8 @@ class _SDFLookup(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, p, table, origin, spacing, hi, strides, corners, bits):
+        if not torch.isfinite(p).all():
+            raise FloatingPointError("SDF lookup: a hand point's position is not finite (the simulation diverged)")
         u = (p - origin) / spacing
         uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), hi)
         i0 = torch.minimum(uc.floor(), hi - 1)
@@ -2430,17 +2432,28 @@ def demo_sha256(demo: Demo) -> str:
 def optimise(groups: list[dict], closure, iters: int, patience: int, tol: float, desc: str, writer=None,
              tag: str = "") -> dict:
     """Adam over param groups on closure() -> (loss, dict of logged terms); keeps the best iterate, stops early
-    after `patience` iterations without a relative improvement `tol`; a non-finite loss stops the run."""
+    after `patience` iterations without a relative improvement `tol`. A step that makes the simulation diverge is
+    reported and undone (the best iterate is kept and this optimisation stops); divergence at the starting point
+    itself stops the run."""
     from tqdm import tqdm
 
     params = [p for g in groups for p in g["params"]]
     opt = torch.optim.Adam(groups)
     best, best_vals, since, log = float("inf"), [p.detach().clone() for p in params], 0, []
     bar = tqdm(range(iters), desc=desc, leave=False, file=sys.stderr, disable=iters == 0)
+    diverged = None
     for it in bar:
-        loss, terms = closure()
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"{desc}: loss became {loss.item()} at iteration {it} (the simulation diverged)")
+        try:
+            loss, terms = closure()
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"loss became {loss.item()}")
+        except FloatingPointError as e:
+            if it == 0:
+                raise FloatingPointError(f"{desc}: {e} at the starting point (the simulation diverged)") from e
+            diverged = it
+            print(f"warning: {desc}: the simulation diverged at iteration {it} ({e}); kept the best iterate and "
+                  f"stopped this optimisation", file=sys.stderr)
+            break
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -2461,7 +2474,8 @@ def optimise(groups: list[dict], closure, iters: int, patience: int, tol: float,
     with torch.no_grad():
         for p, v in zip(params, best_vals, strict=True):
             p.copy_(v)
-    return dict(iters=len(log), loss_first=log[0] if log else None, loss_best=best if log else None)
+    return dict(iters=len(log), loss_first=log[0] if log else None, loss_best=best if log else None,
+                diverged_at=diverged)
 
 
 class TransferProblem:
