@@ -64,17 +64,5 @@ aggregate() {
   python sweeps/aggregate.py --runs "runs/${PREFIX}__*" --out "runs/${PREFIX}_transfer"
 }
 
-case "${1:-}" in
-  list) for i in "${!JOBS[@]}"; do echo "$i ${JOBS[$i]}"; done ;;
-  ids) seq 0 $((${#JOBS[@]} - 1)) ;;
-  job) run_job "$2" ;;
-  aggregate) aggregate ;;
-  "")
-    if [[ -n "${SLURM_ARRAY_TASK_ID:-}" ]]; then
-      run_job "$SLURM_ARRAY_TASK_ID"
-    else
-      for i in "${!JOBS[@]}"; do run_job "$i"; done
-      aggregate
-    fi ;;
-  *) echo "usage: $0 [list | ids | job K | aggregate]" >&2; exit 2 ;;
-esac
+. sweeps/_dispatch.sh  # the script has cd-ed to the repository root
+dispatch "$@"
