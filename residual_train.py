@@ -823,6 +823,12 @@ SEED_RESIDUAL = dict(local_points=100, global_points=500, type_dim=128, point_hi
                      head_hidden=(512, 256, 128))
 
 
+# Input units of the networks: positions in region radii, velocities in VEL_SCALE m/s (a hand point moving 3 mm per
+# frame at 30 fps), angular velocity in rad/s, so that features are O(1): raw metres (~0.01) left the point features
+# nearly constant and the networks learned only from their biases.
+VEL_SCALE = 0.1
+
+
 @dataclass
 class ResidualConfig:
     contact_radius: float = 0.01
@@ -943,8 +949,8 @@ class ResidualPhysics(torch.nn.Module):
             pos = torch.cat([rh[ih], ro[io]], 1)
             vel = torch.cat([vh[ih], vo[io]], 1)
             nrm = torch.cat([zeros_h[ih], no[io]], 1)
-            feats = torch.cat([self.embed(types), pos - pc[:, None], vel, nrm], -1)
-            extra = torch.cat([d[near, None] / cfg.contact_radius, n[near], vh[near]], -1)
+            feats = torch.cat([self.embed(types), (pos - pc[:, None]) / cfg.local_radius, vel / VEL_SCALE, nrm], -1)
+            extra = torch.cat([d[near, None] / cfg.contact_radius, n[near], vh[near] / VEL_SCALE], -1)
             weight = ((cfg.contact_radius - d[near]) / cfg.contact_radius).clamp(0, 1)[:, None]
             f = self.local(feats, torch.cat([mh, mo], 1), extra) * self.force_scale * weight
             force = force + f.sum(0)
@@ -972,9 +978,9 @@ class ResidualPhysics(torch.nn.Module):
         pos = torch.cat([hand_part(rh), ro[go_idx]], 1)
         vel = torch.cat([hand_part(vh), vo[go_idx]], 1)
         nrm = torch.cat([hand_part(zeros_h), no[go_idx]], 1)
-        feats = torch.cat([self.embed(types), pos, vel, nrm], -1)
+        feats = torch.cat([self.embed(types), pos / cfg.global_radius, vel / VEL_SCALE, nrm], -1)
         gap = (x[2] + (ro @ R.T)[:, 2].min() - qs.table_z) if qs.table_z is not None else torch.zeros((), dtype=dt)
-        extra = torch.cat([v @ R, w @ R, R[2] * -1.0, (gap / cfg.global_radius)[None]])[None]
+        extra = torch.cat([v @ R / VEL_SCALE, w @ R, R[2] * -1.0, (gap / cfg.global_radius)[None]])[None]
         g = self.glob(feats, torch.cat([gh_ok, go_ok], 1), extra)[0]
         force = force + g[:3] * self.force_scale
         torque = torque + g[3:] * self.torque_scale
@@ -1150,23 +1156,53 @@ def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_r
     return loss, 100 * dp.detach(), rot_deg, out
 
 
-def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int) -> dict:
-    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows."""
-    wins = buf.windows(length)
-    losses = []
+def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
+                    val_length: int = 10, val_every: int = 25) -> dict:
+    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows, with early
+    stopping: the last buffer trajectory is held out (when there are several) and the networks keep the state with
+    the lowest loss on its val_length-frame windows, checked every val_every steps. Single random windows say
+    nothing about progress (the analytic simulator's own loss ranges over 0..400 between windows, and gradient
+    norms over 1e-4..1e6 through the stiff contact), and the fit can make held-out transitions worse, so the kept
+    state starts as the one it was given: never worse on the held-out trajectory than before this fit.
+    Returns that held-out loss before ("first") and at the kept state ("last")."""
+    held = len(buf.states) > 1
+    train = [w for w in buf.windows(length) if not held or w[0] < len(buf.states) - 1]
+    val_states = buf.states[-1]
+    val_len = min(val_length, len(buf.ctrls[-1]))
+    val_starts = range(0, len(buf.ctrls[-1]) - val_len + 1, max(1, val_len // 2))
+    params = [p for g in opt.param_groups for p in g["params"]]
+
+    def val_loss():
+        with torch.no_grad():
+            return float(np.mean([world_model_loss(st, val_states, t, val_len)[0].item() for t in val_starts]))
+
+    def snapshot():
+        return [p.detach().clone() for p in params]
+
+    first = best = val_loss()
+    best_state, best_step, losses = snapshot(), 0, []
     for k in range(steps):
-        i, t0 = wins[rng.integers(len(wins))]
+        i, t0 = train[rng.integers(len(train))]
         n = min(length, len(buf.ctrls[i]) - t0)
         loss, _, _, _ = world_model_loss(st, buf.states[i], t0, n)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(st.corrected.residual.parameters(), 1.0)  # bounds RAdam's SGD warm-up steps
-        opt.step()
         if not torch.isfinite(loss):
             raise SimDiverged("world-model loss is not finite")
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)  # bounds RAdam's SGD warm-up steps
+        opt.step()
         losses.append(loss.item())
         writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
-    return {"first": losses[0], "last": float(np.mean(losses[-max(1, steps // 10):]))}
+        if (k + 1) % val_every == 0 or k == steps - 1:
+            v = val_loss()
+            writer.add_scalar("fit/world_model_val_loss", v, step0 + k)
+            if v < best:
+                best, best_state, best_step = v, snapshot(), k + 1
+    with torch.no_grad():
+        for p, b in zip(params, best_state, strict=True):
+            p.copy_(b)
+    return {"first": first, "last": best, "kept_step": best_step,
+            "train_mean": float(np.mean(losses)) if losses else float("nan")}
 
 
 def _ct_batch(st: Stage3, buf: ReplayBuffer):
@@ -1379,7 +1415,8 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
         ctrls = exploration(ctrl, args.rollouts_per_iter, args.explore_std, scale, rng)
         buf.add(collect(sim, ctrls, args.threads), ctrls)
         t, c = clock("collect", t, c)
-        fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps)
+        fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps,
+                              args.eval_length)
         t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
         t, c = clock("fit_control", t, c)
