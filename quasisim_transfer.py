@@ -567,12 +567,39 @@ def _convert_dexmv(folder: str) -> Demo:
         raise InputError(f"{folder}/mesh: expected exactly one .obj object mesh, found {len(meshes)}")
     vertices, faces = _load_mesh(meshes[0])
     T_hand = np.linalg.inv(E) @ np.stack(T_obj)  # object pose in the hand camera (data README)
-    R = np.stack([_project_rotation(r) for r in T_hand[:, :3, :3]])
+    R, spin = remove_spin_jitter(np.stack([_project_rotation(r) for r in T_hand[:, :3, :3]]))
     source = (f"dexmv:{os.path.basename(os.path.normpath(folder))} files {frames[0]}..{frames[-1]} "
-              f"(fps {DEXMV_FPS:g} assumed)")
+              f"(fps {DEXMV_FPS:g} assumed)" + (f"; {spin}" if spin else ""))
     # world x follows the camera's optical axis (+z of an OpenCV camera) made horizontal
     return _object_demo(DEXMV_FPS, np.stack(kp).astype(np.float64), None, R, T_hand[:, :3, 3], vertices, faces,
                         source, folder)
+
+
+def remove_spin_jitter(R: np.ndarray, jump_deg: float = 30.0, min_share: float = 0.1) -> tuple[np.ndarray, str]:
+    """Video pose estimators lose a near-symmetric object's spin about its long axis: the DexMV mustard bottle turns
+    60-120 degrees about one object axis between frames (thousands of degrees per second), which no hand did. When
+    more than `min_share` of the frame-to-frame rotations exceed `jump_deg`, the axis those jumps share (principal
+    direction of their rotation vectors, object frame) is found and each frame keeps only the swing of its rotation
+    from the previous (fixed) frame: the axis's direction follows the measurement exactly, the spin about it is
+    carried over. Returns the rotations and a note for `source` ('' when nothing was changed)."""
+    rel = np.einsum("tji,tjk->tik", R[:-1], R[1:])  # R_{t-1}^T R_t, in the object frame
+    q_rel = mat_to_quat_np(rel)
+    angle = 2 * np.degrees(np.arccos(np.clip(np.abs(q_rel[:, 0]), 0, 1)))
+    big = angle > jump_deg
+    if big.mean() <= min_share:
+        return R, ""
+    rotvec = q_rel[big, 1:] * np.sign(q_rel[big, :1])
+    axis = np.linalg.svd(rotvec, full_matrices=False)[2][0]
+    out = [R[0]]
+    for t in range(1, len(R)):
+        q = mat_to_quat_np(out[-1].T @ R[t])
+        twist = np.concatenate([q[:1], (q[1:] @ axis) * axis])
+        twist /= np.linalg.norm(twist)
+        swing = quat_to_mat_np(q) @ quat_to_mat_np(twist).T  # q = swing * twist
+        out.append(out[-1] @ swing)
+    note = (f"spin jitter about object axis ({', '.join(f'{a:.2f}' for a in axis)}) removed: "
+            f"{100 * big.mean():.0f}% of frame-to-frame rotations exceeded {jump_deg:g} deg")
+    return np.stack(out), note
 
 
 def mano_keypoints_from_vertices(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
