@@ -23,9 +23,13 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training
   window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
   quasi simulator's contact stays QuasiSim's; CorrectedSim repeats its rollout loop to add a wrench recomputed from
-  the state each frame. Measured world-model gain is modest: on held-out 10-frame DexMV transitions in MuJoCo the
-  residual (--lr 3e-3) cuts the final error by 14-20 % after 100-150 steps on one buffer and makes rotation 34 %
-  worse on another (not the 30 % cut asked for), and identifying S at the same time (--lr-S) made it worse.
+  the state each frame. Measured world-model gain is not the 30 % cut asked for: the held-out mean error is made by a
+  few lift windows where the analytic quasi sim spins the object 90-160 deg in 10 frames (the target: 7-15 deg);
+  a free per-frame wrench of <= 2 m g fixes such a window, but the networks fitted on random buffer windows move
+  held-out translation error by -43..+120 % and rotation by -20..+141 % between 25-step checkpoints (lead_qs,
+  --lr 3e-3), so the fit keeps the checkpoint best on a held-out buffer trajectory; that choice still does not
+  carry over reliably to fresh rollouts of the refined controls (lead_qs, --lr 3e-3: translation error 14 % lower,
+  rotation 34 % higher). Identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
@@ -97,9 +101,8 @@ class Args:
     fit_steps: int = 100
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
     lr: float = 1e-4
-    """RAdam learning rate of the residual networks (seed 1e-4). In this budget 1e-4 barely moves them (RAdam's
-    rectified warm-up keeps early steps small); 3e-3 learns but does not generalise reliably: held-out 10-frame
-    DexMV error -14..-20 % on a kinematic-retarget buffer, yet rotation +34 % on quasisim_transfer's controls"""
+    """RAdam learning rate of the residual networks (seed 1e-4). In this budget 1e-4 barely moves them (outputs stay
+    ~1 % of m g); 3e-3 learns but does not generalise reliably (see the module notes)"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
@@ -824,8 +827,8 @@ SEED_RESIDUAL = dict(local_points=100, global_points=500, type_dim=128, point_hi
 
 
 # Input units of the networks: positions in region radii, velocities in VEL_SCALE m/s (a hand point moving 3 mm per
-# frame at 30 fps), angular velocity in rad/s, so that features are O(1): raw metres (~0.01) left the point features
-# nearly constant and the networks learned only from their biases.
+# frame at 30 fps), angular velocity in rad/s, so that features are O(1): in raw metres (~0.01) the point features
+# are nearly constant (on the push test the held-out fit went from no gain to 0.958 -> 0.908 with them).
 VEL_SCALE = 0.1
 
 
@@ -1242,7 +1245,7 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
     ref_quat = torch.as_tensor(demo.object_quat, dtype=torch.float64)
     with torch.no_grad():
         kp0 = st.fk.site_positions(st.q_init, st.hand.keypoint_sites)
-    losses = []
+    losses, best = [], None
     for k in range(steps):
         q = qt.project_qpos(st.hand, q_plan)
         pts = st.fk.transform_points(q, st.point_body, st.point_local)
@@ -1255,17 +1258,23 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
         hand = (((kp - kp0).norm(dim=-1) / 0.01) ** 2).mean(-1)
         pen = (st.qs.penetration(pts[:, keep], out["pos"], out["quat"]) / 0.001).square().sum(-1) / pts.shape[1]
         loss = obj.mean() + args.w_hand * hand.mean() + args.w_penetration * pen.mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
         if not torch.isfinite(loss):
             raise SimDiverged("control optimisation loss is not finite")
         losses.append(loss.item())
+        if best is None or losses[-1] < best[0]:
+            best = (losses[-1], q_plan.detach().clone(), out["pos"].detach(), out["quat"].detach(), rot_deg)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
         writer.add_scalar("ctrl/loss", losses[-1], step0 + k)
         writer.add_scalar("ctrl/rot_err_deg", float(rot_deg.mean()), step0 + k)
-    return {"first": losses[0], "last": losses[-1], "rot_err_deg": float(rot_deg.mean()),
-            "trans_err_cm": float(100 * (out["pos"].detach() - ref_pos).norm(dim=-1).mean()),
-            "object_pos": out["pos"].detach(), "object_quat": out["quat"].detach()}
+    # the contact rollout makes this loss rough: Adam's steps often raise it (measured 176 -> 371 over 8 steps), so
+    # the plan keeps the best iterate seen
+    loss, q_best, pos, quat, rot_deg = best
+    with torch.no_grad():
+        q_plan.copy_(q_best)
+    return {"first": losses[0], "last": loss, "rot_err_deg": float(rot_deg.mean()),
+            "trans_err_cm": float(100 * (pos - ref_pos).norm(dim=-1).mean()), "object_pos": pos, "object_quat": quat}
 
 
 def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stage3:

@@ -286,6 +286,23 @@ def test_residual_fit_reduces_world_model_loss(hand):
     assert loss() < 0.97 * before  # measured: 5.26 -> 4.95
 
 
+def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectory(hand):
+    """With several buffer trajectories the last is held out: the fit must lower the loss on it (measured
+    0.958 -> 0.908) and leave the networks in the state it reports, never one worse than where it started."""
+    torch.manual_seed(0)
+    tr, st, _ = push_stage3(hand)
+    ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))[:, :5]
+    buf = rt.ReplayBuffer(15)
+    buf.add(rt.collect(st.sim, ctrls), ctrls)
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-2)
+    fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None),
+                             0, val_length=5, val_every=5)
+    with torch.no_grad():
+        held = float(rt.world_model_loss(st, buf.states[-1], 0, 5)[0])
+    assert held == pytest.approx(fit["last"], rel=1e-9)
+    assert fit["last"] < 0.97 * fit["first"] and fit["kept_step"] > 0
+
+
 def test_collect_matches_sequential_stepping(hand):
     """mujoco.rollout (threads) gives the same frames as step_frame one after another."""
     tr, st, _ = push_stage3(hand)
