@@ -2583,7 +2583,8 @@ def correspondences(human_pts: torch.Tensor, robot_pts: torch.Tensor) -> torch.T
         return d.argmin(1)
 
 
-def _save_atomic(obj: dict, path: str) -> None:
+def save_checkpoint(obj: dict, path: str) -> None:
+    """torch.save through a temporary file and a rename, so a crash never leaves a half-written checkpoint."""
     tmp = f"{path}.tmp{os.getpid()}"
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -2637,7 +2638,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                                  metrics=entry["metrics"], S=entry["S"]))
         for k, v in entry["metrics"].items():
             writer.add_scalar(f"metrics/{k}", v, len(state["done"]))
-        _save_atomic(state, stages_path)
+        save_checkpoint(state, stages_path)
         tqdm_write(f"[{name}] " + json.dumps({k: round(v, 3) for k, v in entry["metrics"].items()}))
 
     def tqdm_write(msg):
@@ -2748,7 +2749,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 sim=dict(table_z=prob.table_z, substeps=args.substeps, sdf_spacing=args.sdf_spacing,
                          contact_smoothing=args.contact_smoothing))
     ckpt["S"] = {k: v.detach().float() for k, v in ckpt["S"].items()}
-    _save_atomic(ckpt, os.path.join(run_dir, "transfer.pt"))
+    save_checkpoint(ckpt, os.path.join(run_dir, "transfer.pt"))
     if args.video:
         keep = np.random.default_rng(args.seed).choice(args.num_points, min(300, args.num_points), replace=False)
         render_demo(demo, os.path.join(run_dir, "final.mp4"),

@@ -1448,12 +1448,6 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
 
 
-def _atomic_save(obj, path: str) -> None:
-    tmp = path + ".tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def load_transfer(path: str) -> dict:
     if not os.path.isfile(path):
         raise qt.InputError(f"--transfer: {path} not found")
@@ -1570,7 +1564,7 @@ def main(args: Args) -> dict:
                          fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
                          sdf_spacing=float(st.qs.sdf["spacing"])),
               log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"]))
-    _atomic_save(ck, os.path.join(out_dir, "residual.pt"))
+    qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))
     result = dict(after, before=before, world_model=wm["mean"],
                   timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s, stage3_cpu_s=stage3_cpu_s),
                   wall_s=time.perf_counter() - t_start, run=out_dir)
