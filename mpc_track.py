@@ -25,6 +25,7 @@ import mujoco.rollout
 import numpy as np
 import torch
 import tyro
+from scipy import ndimage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -73,6 +74,14 @@ class Args:
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
     w_nominal: float = 0.001
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
+    w_contact: float = 1.0
+    """weight of the contact term: in frames where a human fingertip touches the object (within contact_dist of its
+    surface in the demo), the matching robot fingertip's distance to the object surface ((distance / 1 cm)^2) in
+    the look-ahead: rewards closing a grasp before the object has to move (0 = off). Measured (sampling, Shadow):
+    TACO 20:80 rot / trans 28.9 deg / 10.3 cm at 0.3 -> 25.8 / 9.5 at 1; synthetic lift box 5.4 / 0.85 at 0 -> 5.0 /
+    0.69 at 1"""
+    contact_dist: float = 0.015
+    """human fingertip-to-surface distance (m) below which the demo counts the fingertip as touching"""
 
     # ---- gradient planner ----
     grad_horizon: int = 3
@@ -163,19 +172,40 @@ class Reference:
     object_pos: np.ndarray  # (T, 3)
     object_quat: np.ndarray  # (T, 4)
     keypoints: np.ndarray  # (T, K, 3) human keypoints matched to the robot's keypoint sites
+    tips: np.ndarray  # (F,) which keypoint sites are fingertips
+    touch: np.ndarray  # (T, F) the matching human fingertip touches the object in the demo
+    sdf: dict  # the object's signed distance grid (quasisim_transfer.build_object_sdf)
 
     @classmethod
-    def from_demo(cls, demo: Demo, hand) -> Reference:
+    def from_demo(cls, demo: Demo, hand, contact_dist: float) -> Reference:
         kp = np.asarray(demo.hand_keypoints, np.float64)[:, np.asarray(hand.human_keypoint_index)]
-        return cls(np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64), kp)
+        pos, quat = np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64)
+        tips = np.array([i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")])
+        sdf = qt.build_object_sdf(demo.object_vertices, demo.object_faces)
+        touch = surface_distance(sdf, kp[:, tips], pos, quat) < contact_dist
+        return cls(pos, quat, kp, tips, touch, sdf)
+
+
+def surface_distance(sdf: dict, points: np.ndarray, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of world points (..., P, 3) to the object at poses (..., 3), (..., 4): trilinear in the
+    grid, plus the distance to the grid's box beyond it."""
+    local = np.einsum("...pi,...ij->...pj", points - obj_pos[..., None, :], qt.quat_to_mat_np(obj_quat))
+    u = (local - sdf["origin"]) / sdf["spacing"]
+    hi = np.array(sdf["values"].shape) - 1
+    uc = np.clip(u, 0, hi)
+    d = ndimage.map_coordinates(sdf["values"], uc.reshape(-1, 3).T, order=1, mode="nearest").reshape(u.shape[:-1])
+    return d + np.linalg.norm(u - uc, axis=-1) * sdf["spacing"]
 
 
 def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoints, args: Args) -> np.ndarray:
-    """Dimensionless object + keypoint tracking cost summed over look-ahead frames; leading dims are samples."""
+    """Dimensionless object + keypoint (+ contact) cost summed over look-ahead frames; leading dims are samples."""
     trans_cm = 100.0 * np.linalg.norm(obj_pos - ref.object_pos[frames], axis=-1)
     rot_deg = qt.rotation_error_deg(ref.object_quat[frames], obj_quat)
     kp_cm = 100.0 * np.linalg.norm(keypoints - ref.keypoints[frames], axis=-1).mean(-1)
     per_frame = args.w_object * ((trans_cm / 2.0) ** 2 + (rot_deg / 10.0) ** 2) + args.w_keypoint * (kp_cm / 3.0) ** 2
+    if args.w_contact > 0 and len(ref.tips):
+        gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, keypoints[..., ref.tips, :], obj_pos, obj_quat), 0.0)
+        per_frame = per_frame + args.w_contact * (ref.touch[frames] * gap_cm**2).sum(-1)
     return per_frame.sum(-1)
 
 
@@ -697,7 +727,8 @@ def main(args: Args) -> dict:
     if len(nominal) != demo.num_frames:
         raise InputError(f"controls have {len(nominal)} frames but the demo window has {demo.num_frames}")
     q0 = as_numpy(transfer["robot_qpos"])[0].astype(np.float64)
-    ref = Reference.from_demo(demo, hand)
+    physics = rt.scene_physics(transfer, residual["args"] if residual is not None else None)
+    ref = Reference.from_demo(demo, hand, args.contact_dist)
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")
@@ -708,7 +739,7 @@ def main(args: Args) -> dict:
     planners = [args.planner] + (["open-loop"] if args.compare_open_loop and args.planner != "open-loop" else [])
     trajs, metrics = {}, {}
     for p in planners:
-        sim = build_target_sim(hand, demo, sim=args.sim, q0=q0)
+        sim = build_target_sim(hand, demo, sim=args.sim, q0=q0, **physics)
         if args.sim == "mujoco":
             use_exported_model(sim, sim.export_scene(result_dir))
         planner = None
@@ -734,7 +765,7 @@ def main(args: Args) -> dict:
     if args.sim == "mujoco":
         scene = main_sim
     else:
-        scene = build_target_sim(hand, demo, sim="mujoco", q0=q0)
+        scene = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
         use_exported_model(scene, scene.export_scene(result_dir))
     save_npz_atomic(os.path.join(result_dir, "frames.npz"), hand_qpos=traj.hand_qpos, object_pos=traj.object_pos,
                     object_quat=traj.object_quat, keypoints=traj.keypoints, ctrl=traj.frame_ctrl,

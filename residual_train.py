@@ -17,8 +17,12 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   Keypoints and body frames agree to 1e-6 m at random poses (tests). Not reproduced in PyBullet: MuJoCo's armature
   (added to the link inertia instead), tendon couplings (Shadow's distal joints follow J1 only in MuJoCo), hand
   self-collision, soft-contact parameters.
-- Object collision: one convex hull by default. CoACD (--object-collision coacd) gives 2 parts for the mustard
-  bottle (657 vs 699 cm^3, the bottle is nearly convex) at 25 s build vs 0.1 s, with the same replay errors in MuJoCo.
+- Object collision (--object-collision auto): one convex hull when the hull is mostly the object itself (share of the
+  hull's volume inside the mesh, by winding numbers, >= CONVEX_SHARE), else a CoACD decomposition, cached on disk.
+  The mustard bottle: share 0.87 -> hull (CoACD: 2 parts, 657 vs 699 cm^3, same replay errors). The TACO clip's
+  object is an open storage bin held by its wall, fingers inside: share 0.13, its hull (1,576 cm^3) fills the
+  cavity the fingers are in and pushes the bin away at frame 0; CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s
+  once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.4 cm).
 - Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
   (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training
   window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
@@ -38,6 +42,7 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -77,14 +82,19 @@ class Args:
     # ---- target simulator ----
     max_timestep: float = 0.002
     """largest physics step (s); the step is 1/(fps * steps_per_frame) with the fewest substeps that respect it"""
-    object_collision: str = "hull"
-    """object collision geometry from its mesh: hull (one convex hull) | coacd (convex decomposition)"""
+    object_collision: str = "auto"
+    """object collision geometry from its mesh: hull (one convex hull) | coacd (convex decomposition, cached under
+    ~/.cache) | auto (hull for a nearly convex object, else coacd; see the module notes)"""
     coacd_threshold: float = 0.08
     """CoACD concavity threshold (smaller = more parts)"""
     object_friction: float = 1.0
     """sliding friction of the object and the table (the hand keeps its own)"""
     object_mass: float | None = None
     """object mass (kg); default: the identified mass S.mass of transfer.pt"""
+    start_clearance: float = 0.001
+    """the hand's frame-0 pose is moved out of the object until every hand-object contact is at least this far
+    apart (m): recorded grasps interpenetrate the object and MuJoCo kicks it away at the first step otherwise
+    (TACO 20:80, Shadow: 15.4 mm deep at frame 0). Negative: start exactly at transfer.pt's pose"""
 
     # ---- the loop (seed A.3 / C.3) ----
     iterations: int = 2
@@ -142,13 +152,14 @@ class Physics:
     """Target-scene settings shared by both simulators (keyword arguments of build_target_sim)."""
 
     max_timestep: float = 0.002
-    object_collision: str = "hull"
+    object_collision: str = "auto"
     coacd_threshold: float = 0.08
     object_friction: float = 1.0
     object_mass: float = 0.2
     table_size: float = 1.0
     table_thickness: float = 0.05
     bullet_solver_iterations: int = 50
+    start_clearance: float = 0.001
 
 
 def physics_from_kwargs(**kw) -> Physics:
@@ -157,25 +168,65 @@ def physics_from_kwargs(**kw) -> Physics:
     if bad:
         raise qt.InputError(f"unknown physics option(s) {bad}; known: {sorted(names)}")
     phys = Physics(**{k: v for k, v in kw.items() if v is not None})
-    if phys.object_collision not in ("hull", "coacd"):
-        raise qt.InputError(f"object_collision must be hull or coacd, got {phys.object_collision!r}")
+    if phys.object_collision not in COLLISION_METHODS:
+        raise qt.InputError(f"object_collision must be one of {COLLISION_METHODS}, got {phys.object_collision!r}")
     if not (phys.max_timestep > 0 and phys.object_mass > 0):
         raise qt.InputError("max_timestep and object_mass must be positive")
     return phys
 
 
+COLLISION_METHODS = ("auto", "hull", "coacd")
+CONVEX_SHARE = 0.7  # auto: hull when at least this share of the hull's volume is the object's
+# CoACD's tree search, smaller than its defaults (150 iterations, 20 nodes, resolution 2,000): on the TACO bin 38 s vs
+# 74-110 s, 33 vs 32 parts, 464 vs 457 cm^3
+COACD_SEARCH = dict(mcts_iterations=30, mcts_nodes=10, resolution=1000)
+COACD_CACHE_DIR = os.path.join(os.path.expanduser("~"), ".cache", "quasisim_transfer", "coacd")
+
+
+def convex_share(mesh: trimesh.Trimesh, n: int = 1500, seed: int = 0) -> float:
+    """Share of the convex hull's volume inside the mesh (generalized winding number > 1/2 at random points of the
+    hull): ~1 for a convex object, small for a container; works for the open, non-watertight scans."""
+    hull = mesh.convex_hull
+    rng = np.random.default_rng(seed)
+    pts = hull.bounds[0] + rng.random((n, 3)) * hull.extents
+    offset = (hull.face_normals * hull.triangles[:, 0]).sum(-1)
+    pts = pts[(pts @ hull.face_normals.T <= offset).all(1)]  # inside every face plane of the convex hull
+    return float((qt._winding_numbers(np.ascontiguousarray(pts, np.float64),
+                                      np.ascontiguousarray(mesh.vertices[mesh.faces], np.float64)) > 0.5).mean())
+
+
+def _decompose(mesh: trimesh.Trimesh, method: str, threshold: float) -> list[trimesh.Trimesh]:
+    if method == "auto":
+        method = "hull" if convex_share(mesh) >= CONVEX_SHARE else "coacd"
+    if method == "hull":
+        return [mesh.convex_hull]
+    import coacd  # optional: only this option needs it
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold, seed=0, **COACD_SEARCH)
+    return [h for h in (trimesh.Trimesh(v, f).convex_hull for v, f in parts) if h.volume > 1e-9]
+
+
 def object_collision_parts(vertices: np.ndarray, faces: np.ndarray, method: str, threshold: float = 0.08):
-    """Convex pieces (list of (V,3) float64, (F,3) int32) that stand in for the object mesh in collision."""
+    """Convex pieces (list of (V,3) float64, (F,3) int32) that stand in for the object mesh in collision; auto and
+    coacd are cached on disk by mesh, method and threshold (a scan's decomposition takes about a minute)."""
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
     if method == "hull":
         hulls = [mesh.convex_hull]
     else:
-        import coacd  # optional: only this option needs it
-
-        coacd.set_log_level("error")
-        parts = coacd.run_coacd(coacd.Mesh(mesh.vertices, mesh.faces), threshold=threshold, seed=0)
-        hulls = [trimesh.Trimesh(v, f).convex_hull for v, f in parts]
-        hulls = [h for h in hulls if h.volume > 1e-9]
+        tag = f"{method}:{threshold}:{CONVEX_SHARE}".encode()
+        key = hashlib.sha256(mesh.vertices.tobytes() + mesh.faces.tobytes() + tag).hexdigest()
+        path = os.path.join(COACD_CACHE_DIR, f"{key[:32]}.npz")
+        if os.path.isfile(path):
+            with np.load(path) as z:
+                hulls = [trimesh.Trimesh(z[f"v{i}"], z[f"f{i}"]) for i in range(int(z["n"]))]
+        else:
+            hulls = _decompose(mesh, method, threshold)
+            os.makedirs(COACD_CACHE_DIR, exist_ok=True)
+            tmp = f"{path}.tmp{os.getpid()}.npz"
+            np.savez(tmp, n=len(hulls), **{f"v{i}": h.vertices for i, h in enumerate(hulls)},
+                     **{f"f{i}": h.faces for i, h in enumerate(hulls)})
+            os.replace(tmp, path)
     return [(np.asarray(h.vertices, np.float64), np.asarray(h.faces, np.int32)) for h in hulls]
 
 
@@ -257,7 +308,42 @@ class TargetSim:
         self.q0 = np.zeros(self.nq_hand) if q0 is None else np.asarray(q0, np.float64).copy()
         if self.q0.shape != (self.nq_hand,):
             raise qt.InputError(f"q0 has shape {self.q0.shape}, the hand has {self.nq_hand} joints")
+        self.start_penetration_mm = (0.0, 0.0)
+        if self.has_object and phys.start_clearance >= 0:
+            self.q0, self.start_penetration_mm = self._separated(self.q0, phys.start_clearance)
         self._points = None
+
+    def _separated(self, q: np.ndarray, clearance: float, iters: int = 30) -> tuple[np.ndarray, tuple]:
+        """The hand's start pose moved out of the object: a recorded grasp interpenetrates the object (the human's
+        skin is soft, the robot's links are thicker), and MuJoCo would resolve that by kicking the object away at the
+        first step. Damped least squares on the hand-object contact Jacobians, joint limits held; the object stays
+        at the demo's frame-0 pose. Returns the pose and the deepest penetration before and after (mm)."""
+        m, d = self.model, mujoco.MjData(self.model)
+        dof = m.jnt_dofadr[self.joint_ids]
+        lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
+        jac, first = np.zeros((3, m.nv)), 0.0
+        for it in range(iters + 1):
+            d.qpos[self.hand_qpos_adr] = q
+            mujoco.mj_forward(m, d)
+            rows, gaps = [], []
+            for c in d.contact[:d.ncon]:
+                b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+                if c.dist >= clearance or self.object_body not in (b1, b2):
+                    continue
+                hand_body = b2 if b1 == self.object_body else b1
+                if not self.hand_body_mask[hand_body]:
+                    continue
+                away = c.frame[:3] if b1 == self.object_body else -c.frame[:3]  # the normal points geom1 -> geom2
+                mujoco.mj_jac(m, d, jac, None, c.pos, hand_body)
+                rows.append(away @ jac[:, dof])
+                gaps.append(clearance - c.dist)
+            depth = max(1000.0 * (max(gaps, default=clearance) - clearance), 0.0)
+            first = depth if it == 0 else first
+            if not rows or it == iters:
+                break
+            J, e = np.asarray(rows), np.asarray(gaps)
+            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(len(e)), e), lo, hi)
+        return q, (first, depth)
 
     # shared helpers -----------------------------------------------------------------------------------------------
     def _check(self, *arrays):
@@ -660,6 +746,17 @@ def _close_bullet(client, tmp):
     if pb.isConnected(physicsClientId=client):
         pb.disconnect(physicsClientId=client)
     shutil.rmtree(tmp, ignore_errors=True)
+
+
+def scene_physics(transfer: dict, args: dict | None = None) -> dict:
+    """build_target_sim's physics keywords for a transfer: the target-simulator fields of residual_train Args (a
+    residual.pt's `args`, or this script's), with the object mass defaulting to the transfer's identified S.mass, so
+    residual_train.py and mpc_track.py simulate the same scene."""
+    args = args or {}
+    phys = {k: args[k] for k in ("max_timestep", "object_collision", "coacd_threshold", "object_friction",
+                                 "start_clearance") if args.get(k) is not None}
+    phys["object_mass"] = args.get("object_mass") or float(torch.as_tensor(transfer["S"]["mass"]))
+    return phys
 
 
 def build_target_sim(hand, demo, sim: str = "mujoco", q0: np.ndarray | None = None, **physics) -> TargetSim:
@@ -1523,11 +1620,8 @@ def main(args: Args) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(out_dir)
-    mass = args.object_mass or float(torch.as_tensor(transfer["S"]["mass"]))
     sim = build_target_sim(hand, demo, args.sim, q0=np.asarray(transfer["robot_qpos"][0]),
-                           max_timestep=args.max_timestep, object_collision=args.object_collision,
-                           coacd_threshold=args.coacd_threshold, object_friction=args.object_friction,
-                           object_mass=mass)
+                           **scene_physics(transfer, asdict(args)))
     ctrl0 = np.asarray(transfer["ctrl"], np.float64)
     t = time.perf_counter()
     before = replay_metrics(sim, demo, hand, ctrl0)

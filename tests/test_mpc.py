@@ -93,7 +93,7 @@ def test_sampling_planner_reads_but_never_writes_the_evaluated_state(hand, tmp_p
     demo, ctrl = box_demo(), grasp_ctrl()
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
     args = mt.Args(transfer="x", samples=8, iterations=1, horizon=3, threads=2)
-    planner = mt.SamplingPlanner(sim, ctrl, mt.Reference.from_demo(demo, hand), hand, args)
+    planner = mt.SamplingPlanner(sim, ctrl, mt.Reference.from_demo(demo, hand, 0.015), hand, args)
     for k in range(1, 4):
         sim.step_frame(ctrl[k])
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
@@ -113,7 +113,7 @@ def test_sampling_mpc_corrects_what_open_loop_cannot(hand, tmp_path):
     n = 16
     demo, ctrl = box_demo(n), np.tile(grasp_ctrl()[0], (n, 1))
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
-    ref = mt.Reference.from_demo(demo, hand)
+    ref = mt.Reference.from_demo(demo, hand, 0.015)
     ref.keypoints = np.asarray(sim.keypoints())[None].repeat(n, 0) + [0.0, 0.04, 0.0]
     args = mt.Args(transfer="x", samples=16, iterations=1, horizon=3, threads=2, w_object=0.0, w_keypoint=1.0,
                    w_nominal=0.0, w_smooth=0.0, noise_root_pos=0.01)
@@ -151,7 +151,7 @@ def test_gradient_mpc_moves_toward_the_reference(hand, tmp_path, model):
     n = 4
     demo, ctrl = box_demo(n), np.tile(grasp_ctrl()[0], (n, 1))
     sim = exported_sim(hand, demo, ctrl[0], tmp_path)
-    ref = mt.Reference.from_demo(demo, hand)
+    ref = mt.Reference.from_demo(demo, hand, 0.015)
     ref.keypoints = np.asarray(sim.keypoints())[None].repeat(n, 0) + [0.0, 0.02, 0.0]
     args = mt.Args(transfer="x", planner="gradient", model=model, grad_horizon=2, grad_steps=5, grad_lr=2e-3,
                    w_object=0.0, w_nominal=0.0, w_smooth=0.0, mpc_points=64, soften_samples=2)

@@ -1,0 +1,63 @@
+"""The target scene: object collision geometry (a container keeps its cavity, a convex object is one hull) and a
+start pose that does not interpenetrate the object."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+
+import residual_train as rt
+
+
+def open_bin(size=(0.12, 0.08, 0.06), wall=0.006) -> trimesh.Trimesh:
+    """A storage bin: a floor and four walls of thickness `wall`, open at the top (like the TACO clip's object)."""
+    x, y, z = size
+    slabs = [((x, y, wall), (0, 0, wall / 2))]
+    slabs += [((wall, y, z), (s * (x - wall) / 2, 0, z / 2)) for s in (-1, 1)]
+    slabs += [((x, wall, z), (0, s * (y - wall) / 2, z / 2)) for s in (-1, 1)]
+    return trimesh.util.concatenate([trimesh.creation.box(e, trimesh.transformations.translation_matrix(c))
+                                     for e, c in slabs])
+
+
+def test_convex_share_tells_a_container_from_a_box():
+    assert rt.convex_share(trimesh.creation.box((0.1, 0.08, 0.06))) > 0.97
+    assert rt.convex_share(open_bin()) < 0.4
+
+
+def test_auto_collision_keeps_the_cavity_of_a_container_and_caches_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(rt, "COACD_CACHE_DIR", str(tmp_path))
+    mesh = open_bin()
+    parts = rt.object_collision_parts(mesh.vertices, mesh.faces, "auto")
+    volume = sum(trimesh.Trimesh(v, f).volume for v, f in parts)
+    assert len(parts) > 1 and volume < 0.5 * mesh.convex_hull.volume
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    again = rt.object_collision_parts(mesh.vertices, mesh.faces, "auto")
+    assert all(np.array_equal(a[0], b[0]) for a, b in zip(parts, again, strict=True))
+    box = trimesh.creation.box((0.1, 0.08, 0.06))
+    assert len(rt.object_collision_parts(box.vertices, box.faces, "auto")) == 1
+
+
+def test_unknown_collision_method_is_input_error():
+    with pytest.raises(rt.qt.InputError, match="object_collision"):
+        rt.physics_from_kwargs(object_collision="vhacd")
+
+
+def test_a_start_pose_inside_the_object_is_moved_out_of_it():
+    """A recorded grasp that interpenetrates the object must not start the simulation (MuJoCo would kick the object
+    away); the hand is moved out, the object stays where the demo has it."""
+    hand = rt.qt.load_hand("eyesight")
+    box = trimesh.creation.box([0.05, 0.05, 0.08])
+    n = 5
+    demo = SimpleNamespace(fps=30.0, has_object=True, num_frames=n, object_vertices=box.vertices.astype(np.float32),
+                           object_faces=box.faces.astype(np.int32),
+                           object_pos=np.tile([0.1, 0.0, 0.04], (n, 1)).astype(np.float32),
+                           object_quat=np.tile([1.0, 0, 0, 0], (n, 1)).astype(np.float32))
+    q0 = np.zeros(len(hand.joint_names))
+    q0[2] = 0.085  # the palm's underside 1-2 cm inside the box's top
+    kept = rt.build_target_sim(hand, demo, "mujoco", q0=q0, start_clearance=-1.0)
+    moved = rt.build_target_sim(hand, demo, "mujoco", q0=q0)
+    assert np.array_equal(kept.q0, q0) and kept.penetration_mm() > 5.0
+    before, after = moved.start_penetration_mm
+    assert before > 5.0 and after == 0.0 and moved.penetration_mm() < 0.5
+    assert np.allclose(moved.object_pose()[0], demo.object_pos[0], atol=1e-6)
