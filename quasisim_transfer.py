@@ -32,6 +32,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.spatial
 import scipy.spatial.transform
+import scipy.special
 import torch
 import tqdm
 import trimesh
@@ -2002,10 +2003,8 @@ def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.cat([aw * bw - (av * bv).sum(-1, keepdim=True), aw * bv + bw * av + torch.cross(av, bv, dim=-1)], -1)
 
 
-def _quat_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constant tensors that turn the per-substep rotation algebra into one matmul each (autograd cost is per op):
-    R = Q2R @ vec(q q^T) (homogeneous form, exact for unit q); dq/dt = (Q2W @ q).reshape(4, 3) @ w / 2 for the
-    world angular velocity w; [r]x = (r @ SKEW).reshape(3, 3)."""
+def _quat_to_mat_matrix() -> np.ndarray:
+    """Q2R (9, 16) with vec(R) = Q2R @ vec(q q^T): the rotation in homogeneous form (exact for unit q), one matmul."""
     def homog(q):
         w, x, y, z = q
         return np.array([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y),
@@ -2016,14 +2015,7 @@ def _quat_matrices() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a in range(4):
         for b in range(4):
             q2r[:, a, b] = homog(eye[a]) if a == b else (homog(eye[a] + eye[b]) - homog(eye[a]) - homog(eye[b])) / 2
-    q2w = np.zeros((4, 3, 4))  # [0, w] (x) q as a linear map of w
-    for k, (w, x, y, z) in enumerate(eye):
-        q2w[:, :, k] = [[-x, -y, -z], [w, z, -y], [-z, w, x], [y, -x, w]]
-    skew = np.zeros((3, 3, 3))
-    for k in range(3):
-        e = np.eye(3)[k]
-        skew[k] = np.cross(e, np.eye(3))  # row i: e_k x e_i -> skew[k] maps to [e_k]x transposed
-    return q2r.reshape(9, 16), q2w.reshape(12, 4), -skew.reshape(3, 9)
+    return q2r.reshape(9, 16)
 
 
 def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
@@ -2032,7 +2024,7 @@ def quat_to_mat(q: torch.Tensor) -> torch.Tensor:
     return ((q[..., :, None] * q[..., None, :]).reshape(*q.shape[:-1], 16) @ q2r.T).reshape(*q.shape[:-1], 3, 3)
 
 
-_Q2R, _Q2W, _SKEW = _quat_matrices()
+_Q2R = _quat_to_mat_matrix()
 
 
 _SDF_CACHE: dict[str, dict] = {}
@@ -2098,40 +2090,259 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
     return sdf
 
 
+# The simulator's inner loop is numpy with hand-written adjoints (each substep and each SDF lookup one autograd node):
+# the torch version spent its time in per-op dispatch (~250 tiny ops per substep, forward and again in backward, ~3 us
+# each); numpy ops cost about a third of that and the adjoint needs no graph. Vectors are stored along the first axis,
+# (3, N), so that per-contact dot products reduce over rows (summing over a trailing axis of 3 is ~5x slower).
+_ROLL1, _ROLL2 = [1, 2, 0], [2, 0, 1]
+_CORNER_BITS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+_CORNER_SIGN = np.concatenate([np.ones((1, 8)), _CORNER_BITS.T * 2.0 - 1])[:, :, None]  # d(weight)/df of each corner
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for (3, ...) arrays (np.cross is ~2x slower at these sizes)."""
+    return a.take(_ROLL1, 0) * b.take(_ROLL2, 0) - a.take(_ROLL2, 0) * b.take(_ROLL1, 0)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]x: _skew(v) @ r = v x r."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _sdf_eval(grid: dict, p: np.ndarray) -> tuple:
+    """Trilinear (distance, gradient) of an SDF grid at points p (3, N); beyond the grid the distance to the grid box
+    is added. Returns distance (N,), unit normal (3, N) and what _sdf_vjp needs."""
+    if not np.isfinite(p).all():
+        raise FloatingPointError("SDF lookup: a hand point's position is not finite (the simulation diverged)")
+    u = (p - grid["origin"]) / grid["spacing"]
+    uc = np.minimum(np.maximum(u, 0.0), grid["hi"])
+    i0 = np.minimum(np.floor(uc), grid["hi"] - 1)
+    f = uc - i0
+    corner = np.take(grid["table"], (grid["strides"] @ i0).astype(np.int64) + grid["corners"], axis=0)  # (8, N, 4)
+    a = np.stack([1 - f, f])[_CORNER_BITS.T, np.arange(3)[:, None]]  # (3, 8, N): per axis, each corner's weight
+    a01 = a[0] * a[1]
+    w = np.stack([a01 * a[2], a[1] * a[2], a[0] * a[2], a01])
+    w *= _CORNER_SIGN  # (4, 8, N): the corner weights and their derivatives in f_x, f_y, f_z
+    val = np.einsum("ajn,jnc->acn", w, corner)  # (4, 4, N): (value, d/df_xyz) of (distance, gradient)
+    out = u - uc
+    out_len = np.sqrt((out * out).sum(0))
+    d = val[0, 0] + out_len * grid["spacing"]
+    gnorm = np.sqrt((val[0, 1:] * val[0, 1:]).sum(0)) + 1e-9
+    n = val[0, 1:] / gnorm
+    jac = val[1:] * ((u == uc) / grid["spacing"])[:, None]  # (3, 4, N): d(distance, gradient)/dp
+    return d, n, (jac, out / (out_len + 1e-12), n, gnorm)
+
+
+def _sdf_vjp(saved: tuple, gd: np.ndarray, gn: np.ndarray) -> np.ndarray:
+    jac, out_dir, n, gnorm = saved
+    gval = np.concatenate([gd[None], (gn - n * (n * gn).sum(0)) / gnorm])
+    return (jac * gval).sum(1) + gd * out_dir
+
+
 class _SDFLookup(torch.autograd.Function):
-    """Trilinear lookup of (distance, gradient) in an SDF grid with the analytic Jacobian cached in forward: one
-    autograd node instead of ~30 (the rollout's backward cost is per node)."""
+    @staticmethod
+    def forward(ctx, p, grid):
+        d, n, ctx.saved = _sdf_eval(grid, np.ascontiguousarray(p.detach().numpy().T))
+        return torch.from_numpy(d), torch.from_numpy(n.T)
 
     @staticmethod
-    def forward(ctx, p, table, origin, spacing, hi, strides, corners, bits):
-        if not torch.isfinite(p).all():
-            raise FloatingPointError("SDF lookup: a hand point's position is not finite (the simulation diverged)")
-        u = (p - origin) / spacing
-        uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), hi)
-        i0 = torch.minimum(uc.floor(), hi - 1)
-        f = uc - i0
-        corner = table[(i0.long() * strides).sum(-1, keepdim=True) + corners]  # (N, 8, 4)
-        ff = torch.where(bits, f[:, None, :], 1 - f[:, None, :])  # (N, 8, 3) per-axis weight of each corner
-        sgn = bits.to(p.dtype) * 2 - 1
-        w = ff.prod(-1)  # (N, 8)
-        dw = torch.stack([sgn[:, 0] * ff[:, :, 1] * ff[:, :, 2], sgn[:, 1] * ff[:, :, 0] * ff[:, :, 2],
-                          sgn[:, 2] * ff[:, :, 0] * ff[:, :, 1]], -1) * ((u == uc).to(p.dtype) / spacing)[:, None]
-        val = (w[:, None] @ corner).squeeze(1)
-        out = u - uc
-        out_len = out.norm(dim=-1)
-        d = val[:, 0] + out_len * spacing
-        gnorm = val[:, 1:].norm(dim=-1, keepdim=True) + 1e-9
-        n = val[:, 1:] / gnorm
-        ctx.save_for_backward(corner, dw, out / (out_len[:, None] + 1e-12), n, gnorm)
-        return d, n
-
-    @staticmethod
+    @torch.autograd.function.once_differentiable
     def backward(ctx, grad_d, grad_n):
-        corner, dw, out_dir, n, gnorm = ctx.saved_tensors
-        grad_g = (grad_n - n * (n * grad_n).sum(-1, keepdim=True)) / gnorm
-        grad_val = torch.cat([grad_d[:, None], grad_g], -1)  # (N, 4)
-        grad_p = ((corner @ grad_val[:, :, None]).transpose(1, 2) @ dw).squeeze(1) + grad_d[:, None] * out_dir
-        return grad_p, None, None, None, None, None, None, None
+        gp = _sdf_vjp(ctx.saved, grad_d.numpy(), np.ascontiguousarray(grad_n.numpy().T))
+        return torch.from_numpy(gp.T), None
+
+
+def _substep(c: dict, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
+    """One substep (QuasiSim.step): state x (3,), q (4,), vw (6,), s (3, N), sig (N,); hand (3, P) the hand points at
+    the end of the substep, vo (3, N) their velocity (zero for the table points), S = (mass, inertia_diag (3,),
+    lin_damping, ang_damping), wrench (6,) or None. Returns the new state and what _substep_vjp needs."""
+    dt = c["dt"]
+    mass, inertia, lin_damping, ang_damping = S
+    R = (np.outer(q, q).reshape(16) @ _Q2R.T).reshape(3, 3)
+    r_h = hand - x[:, None]
+    d_h, n_h, sdf = _sdf_eval(c["grid"], R.T @ r_h + c["com"])
+    r_t = R @ c["obj"]
+    r = np.concatenate([r_h, r_t], 1)
+    u = np.concatenate([R @ -n_h, c["up"]], 1)  # direction of the push on the object
+    d_t = r_t[2] + (x[2] - c["table_z"]) if c["table_z"] is not None else c["far"]
+    bpen = c["bdc"] - c["beta"] * np.concatenate([d_h, d_t])
+    linear = bpen > 20  # torch's softplus threshold, kept so that results match the torch version's
+    ez = np.exp(np.minimum(bpen, 20.0))
+    sp = np.where(linear, bpen, np.log1p(ez)) / c["beta"]
+    act = scipy.special.expit(bpen)
+    vn_o = (vo * u).sum(0)
+    su = (s * u).sum(0)
+    s_t = s - su * u
+    kfe = sig * c["k_f"] * act
+    e_n = c["k_n"] * sp + c["k_d"] * act * vn_o
+    z = s_t - dt * (vo - vn_o * u)
+    f0 = u * e_n - kfe * z
+    b = dt * kfe
+    # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]
+    uj = np.concatenate([u, _cross(r, u)])  # J_i^T u_i
+    cc = c["kdt"] * act - b
+    rb = r * b
+    skew_br = _skew(rb.sum(1))
+    iw = (R * inertia) @ R.T
+    lhs = (uj * cc) @ uj.T
+    lhs[:3, :3] += np.diag(np.full(3, b.sum() + lin_damping))
+    lhs[:3, 3:] -= skew_br
+    lhs[3:, :3] += skew_br
+    lhs[3:, 3:] += np.diag(np.full(3, (rb * r).sum() + ang_damping)) - rb @ r.T
+    m6 = np.zeros((6, 6))
+    m6[:3, :3] = np.diag(np.full(3, mass))
+    m6[3:, 3:] = iw
+    lhs = m6 + dt * lhs
+    w = vw[3:]
+    iww = iw @ w
+    ext = np.concatenate([[0.0, 0.0, -c["gravity"] * mass], -_cross(w, iww)])
+    rhs = m6 @ vw + dt * (np.concatenate([f0.sum(1), _cross(r, f0).sum(1)]) + ext)
+    if wrench is not None:
+        rhs = rhs + dt * wrench
+    vw1 = np.linalg.solve(lhs, rhs)
+    w1 = vw1[3:]
+    vpt = vw1[:3, None] + _skew(w1) @ r
+    vrel = vpt - vo
+    vrel_n = (vrel * u).sum(0)
+    y = s_t + dt * (vrel - vrel_n * u)
+    s1 = act * y
+    pn = (vpt * u).sum(0)
+    fn_pre = c["k_n"] * (sp - dt * act * pn) - c["k_d"] * act * vrel_n
+    s1n = np.sqrt((s1 * s1).sum(0))
+    ft = c["k_f"] * s1n
+    lim = c["mu"] * np.maximum(fn_pre, 0.0) + 1e-12
+    th = np.tanh(ft / lim)
+    ratio = lim * th / (ft + 1e-12)
+    q1 = q + (0.5 * dt) * np.concatenate([[-(w1 @ q[1:])], q[0] * w1 + _cross(w1, q[1:])])
+    nq1 = np.sqrt(q1 @ q1)
+    qn = q1 / nq1
+    saved = (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, m6, lhs, w,
+             iww, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia, sig)
+    return (x + dt * vw1[:3], qn, vw1, s1 * ratio, ratio), saved
+
+
+def _substep_vjp(c: dict, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tuple:
+    """Adjoint of _substep: gradients of its outputs -> gradients of (x, q, vw, s, sig, hand, vo, S, wrench)."""
+    (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, m6, lhs, w,
+     iww, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia, sig) = saved
+    dt, P, k_n, k_d, k_f = c["dt"], r_h.shape[1], c["k_n"], c["k_d"], c["k_f"]
+    w1 = vw1[3:]
+    # friction limit: s_out = s1 ratio, sig_out = ratio = lim tanh(ft / lim) / (ft + eps)
+    gs1 = gs_out * ratio
+    g_over = ((gs_out * s1).sum(0) + gsig_out) / (ft + 1e-12)
+    sech2 = 1 - th * th
+    gft = g_over * (sech2 - ratio)
+    gs1 += (gft * k_f / np.where(s1n > 0, s1n, np.inf)) * s1
+    gfn = g_over * (th - ft / lim * sech2) * c["mu"] * (fn_pre > 0)
+    gsp = k_n * gfn
+    gact = -(k_n * dt * pn + k_d * vrel_n) * gfn + (gs1 * y).sum(0)
+    gy = act * gs1
+    gvrel_n = -k_d * act * gfn - dt * (gy * u).sum(0)
+    gpn = -k_n * dt * act * gfn
+    gvrel = dt * gy + gvrel_n * u
+    gu = gvrel_n * vrel + gpn * vpt - dt * vrel_n * gy
+    gvpt = gpn * u + gvrel
+    gvo = -gvrel
+    # q_out = q1 / |q1|, q1 = q + dt/2 [0, w1] (x) q
+    gq1 = (gqn - qn * (qn @ gqn)) / nq1
+    g0, gv = 0.5 * dt * gq1[0], 0.5 * dt * gq1[1:]
+    gq = gq1 + np.concatenate([[gv @ w1], _cross(gv, w1) - g0 * w1])
+    gvw1 = gvw1 + np.concatenate([gvpt.sum(1) + dt * gx1, _cross(r, gvpt).sum(1) - g0 * q[1:] + q[0] * gv
+                                  + _cross(q[1:], gv)])
+    gr = _skew(w1).T @ gvpt
+    # the implicit solve: lhs vw1 = rhs = M vw + dt (sum_i J_i^T f0_i + ext + wrench)
+    grhs = np.linalg.solve(lhs.T, gvw1)
+    glhs = -np.outer(grhs, vw1)
+    gm6 = np.outer(grhs, vw) + glhs
+    gvw = m6 @ grhs
+    h = dt * grhs
+    gf0 = h[:3, None] + _skew(h[3:]) @ r
+    gr += _skew(h[3:]).T @ f0
+    gtw = _cross(h[3:], w)
+    gvw[3:] -= _cross(iww, h[3:]) + iw @ gtw
+    giw = gm6[3:, 3:] - np.outer(gtw, w)
+    gmass = np.trace(gm6[:3, :3]) - c["gravity"] * h[2]
+    ga = dt * glhs
+    gcc = ((ga @ uj) * uj).sum(0)
+    guj = (ga + ga.T) @ (uj * cc)
+    gu += guj[:3] + _cross(guj[3:], r)
+    gr += _cross(u, guj[3:])
+    gact += c["kdt"] * gcc
+    g22 = ga[3:, 3:]
+    dg = ga[3:, :3] - ga[:3, 3:]
+    axial = np.array([dg[2, 1] - dg[1, 2], dg[0, 2] - dg[2, 0], dg[1, 0] - dg[0, 1]])
+    tr22 = np.trace(g22)
+    g22r = g22 @ r
+    gb = np.trace(ga[:3, :3]) + axial @ r + tr22 * (r * r).sum(0) - (r * g22r).sum(0) - gcc
+    gr += b * (axial[:, None] + 2 * tr22 * r - g22r - g22.T @ r)
+    # f0 = u e_n - kfe z, b = dt kfe
+    gu += gf0 * e_n
+    ge = (gf0 * u).sum(0)
+    gkfe = dt * gb - (gf0 * z).sum(0)
+    gz = -kfe * gf0
+    gsp += k_n * ge
+    gact += k_d * vn_o * ge + gkfe * sig * k_f
+    gvn_o = k_d * act * ge + dt * (gz * u).sum(0)
+    gs_t = gy + gz
+    gvo += gvn_o * u - dt * gz
+    gsu = -(gs_t * u).sum(0)
+    gu += gsu * s - su * gs_t + dt * vn_o * gz + gvn_o * vo
+    gs = gs_t + gsu * u
+    gsig = gkfe * k_f * act
+    gd = -(gsp * np.where(linear, 1.0, ez / (ez + 1)) + c["beta"] * gact * act * (1 - act))
+    # u = [-R n_h, up], r = [r_h, R obj], distance = [sdf(R^T r_h + com), table gap]
+    gu_h = gu[:, :P]
+    gx = gx1.copy()
+    gr_t = gr[:, P:]
+    if c["table_z"] is not None:
+        gr_t[2] += gd[P:]
+        gx[2] += gd[P:].sum()
+    gloc = _sdf_vjp(sdf, gd[:P], R.T @ -gu_h)
+    gr_h = gr[:, :P] + R @ gloc
+    gx -= gr_h.sum(1)
+    gR = r_h @ gloc.T + gr_t @ c["obj"].T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia
+    mq = (gR.reshape(9) @ _Q2R).reshape(4, 4)
+    gq += (mq + mq.T) @ q
+    gS = (gmass, (R * (giw @ R)).sum(0), np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
+    return gx, gq, gvw, gs, gsig, gr_h, gvo, gS, h
+
+
+class _Frame(torch.autograd.Function):
+    """QuasiSim.step: one frame's substeps, hand points moving linearly from h0 to h1 (P, 3), as one autograd node."""
+
+    @staticmethod
+    def forward(ctx, c, x, q, vw, s, sig, h0, h1, mass, inertia, lin_damping, ang_damping, wrench):
+        h0, h1 = (np.ascontiguousarray(h.detach().numpy().T) for h in (h0, h1))
+        vo = np.concatenate([(h1 - h0) * c["fps"], c["zeros"]], 1)
+        S = (mass.item(), inertia.detach().numpy(), lin_damping.item(), ang_damping.item())
+        state = (x.detach().numpy(), q.detach().numpy(), vw.detach().numpy(),
+                 np.ascontiguousarray(s.detach().numpy().T), sig.detach().numpy())
+        wr = None if wrench is None else wrench.detach().numpy()
+        ctx.c, ctx.saved, ctx.has_wrench, n = c, [], wrench is not None, c["substeps"]
+        for k in range(n):
+            state, saved = _substep(c, *state, h1 if k == n - 1 else h0 + (h1 - h0) * ((k + 1) / n), vo, S, wr)
+            ctx.saved.append(saved)
+        x, q, vw, s, sig = state
+        return torch.from_numpy(x), torch.from_numpy(q), torch.from_numpy(vw), torch.from_numpy(s.T), \
+            torch.from_numpy(sig)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gx, gq, gvw, gs, gsig):
+        c, n = ctx.c, ctx.c["substeps"]
+        g = (gx.numpy(), gq.numpy(), gvw.numpy(), np.ascontiguousarray(gs.numpy().T), gsig.numpy())
+        gh0 = gh1 = gvo = gwr = 0.0
+        gS = (0.0,) * 4
+        for k in reversed(range(n)):
+            *g, ghand, gvo_k, gS_k, gwr_k = _substep_vjp(c, ctx.saved[k], *g)
+            alpha = (k + 1) / n
+            gh0, gh1, gvo, gwr = gh0 + (1 - alpha) * ghand, gh1 + alpha * ghand, gvo + gvo_k, gwr + gwr_k
+            gS = tuple(a + b for a, b in zip(gS, gS_k, strict=True))
+        gv_hand = c["fps"] * gvo[:, :ghand.shape[1]]
+        gx, gq, gvw, gs, gsig = (torch.from_numpy(a) for a in g)
+        gS = (torch.as_tensor(a, dtype=torch.float64) for a in gS)
+        return (None, gx, gq, gvw, gs.T, gsig, torch.from_numpy((gh0 - gv_hand).T), torch.from_numpy((gh1 + gv_hand).T),
+                *gS, torch.from_numpy(gwr) if ctx.has_wrench else None)
 
 
 class QuasiSim(torch.nn.Module):
@@ -2140,13 +2351,15 @@ class QuasiSim(torch.nn.Module):
     Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
     mass), lin_damping [N s/m], ang_damping [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
     internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
+    float64 throughout (the inner loop is numpy float64).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,
                  table_z: float | None = None, table_row: dict | None = None, density: float = 400.0,
                  gravity: float = 9.81, sdf_spacing: float = 0.004, object_points: int = 128,
-                 contact_smoothing: float = 5e-4, seed: int = 0, dtype: torch.dtype = torch.float64):
+                 contact_smoothing: float = 5e-4, seed: int = 0):
         super().__init__()
+        f64 = torch.float64
         mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
         hull = mesh.convex_hull
         mass = density * hull.volume
@@ -2160,17 +2373,14 @@ class QuasiSim(torch.nn.Module):
         vals = np.concatenate([self.sdf["values"][..., None], self.sdf["grad"]], -1)
         shape = np.array(vals.shape[:3])
         strides = np.array([shape[1] * shape[2], shape[2], 1])
-        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) @ strides
-        self.register_buffer("sdf_table", torch.tensor(vals.reshape(-1, 4), dtype=dtype))
-        self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=dtype))
-        self.register_buffer("sdf_hi", torch.tensor(shape - 1, dtype=dtype))
+        self.register_buffer("sdf_table", torch.tensor(vals.reshape(-1, 4), dtype=f64))
+        self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=f64))
+        self.register_buffer("sdf_hi", torch.tensor(shape - 1, dtype=f64))
         self.register_buffer("sdf_strides", torch.tensor(strides))
-        self.register_buffer("sdf_corners", torch.tensor(corners))
-        self.register_buffer("sdf_bits", torch.tensor([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]) > 0)
-        self.register_buffer("q2r", torch.tensor(_Q2R.T, dtype=dtype))
-        self.register_buffer("q2w", torch.tensor(_Q2W, dtype=dtype))
-        self.register_buffer("neg_skew", torch.tensor(-_SKEW, dtype=dtype))
-        self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=dtype))
+        self._grid = dict(table=self.sdf_table.numpy(), origin=self.sdf["origin"][:, None], spacing=self.sdf["spacing"],
+                          hi=(shape - 1.0)[:, None], strides=strides.astype(np.float64),
+                          corners=(_CORNER_BITS @ strides)[:, None])
+        self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=f64))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
             keep = [int(np.argmin(hv[:, 2]))]
@@ -2179,16 +2389,12 @@ class QuasiSim(torch.nn.Module):
                 keep.append(int(np.argmax(d)))
                 d = np.minimum(d, np.linalg.norm(hv - hv[keep[-1]], axis=1))
             hv = hv[keep]
-        self.register_buffer("object_points", torch.tensor(hv - hull.center_mass, dtype=dtype))
-        self.register_buffer("eye3", torch.eye(3, dtype=dtype))
-        self.register_buffer("down", torch.tensor([0.0, 0.0, -1.0], dtype=dtype))
-        self.register_buffer("up_t", torch.zeros(len(hv), 3, dtype=dtype).index_fill_(1, torch.tensor([2]), 1.0))
-        self.register_buffer("far_t", torch.ones(len(hv), dtype=dtype))
+        self.register_buffer("object_points", torch.tensor(hv - hull.center_mass, dtype=f64))
         self._guess = None  # the last culled rollout's trajectory: where to look for contacts next time
-        self.log_mass = torch.nn.Parameter(torch.tensor(np.log(mass), dtype=dtype))
-        self.log_inertia = torch.nn.Parameter(torch.tensor(np.log(inertia), dtype=dtype))
-        self.log_lin_damping = torch.nn.Parameter(torch.tensor(np.log(1e-3), dtype=dtype))
-        self.log_ang_damping = torch.nn.Parameter(torch.tensor(np.log(1e-5), dtype=dtype))
+        self.log_mass = torch.nn.Parameter(torch.tensor(np.log(mass), dtype=f64))
+        self.log_inertia = torch.nn.Parameter(torch.tensor(np.log(inertia), dtype=f64))
+        self.log_lin_damping = torch.nn.Parameter(torch.tensor(np.log(1e-3), dtype=f64))
+        self.log_ang_damping = torch.nn.Parameter(torch.tensor(np.log(1e-5), dtype=f64))
 
     # ---- S ----
     def S(self) -> dict:
@@ -2208,8 +2414,7 @@ class QuasiSim(torch.nn.Module):
     def sdf_lookup(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,3) points in the mesh frame -> signed distance (N,) and outward unit normal (N,3): trilinear in the
         grid (distance, gradient), differentiable in p; beyond the grid the distance to the grid box is added."""
-        return _SDFLookup.apply(p.to(self.sdf_table.dtype), self.sdf_table, self.sdf_origin, self.sdf["spacing"],
-                                self.sdf_hi, self.sdf_strides, self.sdf_corners, self.sdf_bits)
+        return _SDFLookup.apply(p.to(torch.float64), self._grid)
 
     def object_frame(self, points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
         """World points (..., P, 3) -> the mesh frame of the object at mesh-frame poses pos (..., 3), quat (..., 4)."""
@@ -2236,80 +2441,39 @@ class QuasiSim(torch.nn.Module):
                     sig=torch.ones(n, dtype=dt))
 
     def pose(self, state: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mesh-frame pose (pos, quat) of a state."""
+        """Mesh-frame pose (pos, quat) of a state (or of stacked states)."""
         return state["x"] - quat_to_mat(state["q"]) @ self.com_local, state["q"]
 
     def _point_params(self, row: dict, num_points: int, share: int, table_keep: torch.Tensor | None = None) -> dict:
-        """Per-contact constants for P hand points then the kept table points (all hull points by default):
-        d_c, k_n, k_d, k_f, mu, the softplus sharpness; the hand's stiffness is shared out 1/share, the table's
-        1/(number of hull points)."""
-        dt = self.sdf_table.dtype
+        """What step() needs besides the state, for P hand points then the kept table points (all hull points by
+        default): per contact d_c, k_n, k_d, k_f, mu and the softplus sharpness beta, the hand's stiffness shared out
+        1/share, the table's 1/(number of hull points); the object's points, the SDF grid, the step's constants."""
         obj = self.object_points if table_keep is None else self.object_points[table_keep]
         n_all, n_o = len(self.object_points), len(obj)
         tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
-        out = dict(obj=obj, up=self.up_t[:n_o], far=self.far_t[:n_o])
+        up = np.zeros((3, n_o))
+        up[2] = 1.0
+        out = dict(obj=np.ascontiguousarray(obj.numpy().T), up=up, far=np.ones(n_o), zeros=np.zeros((3, n_o)),
+                   com=self.com_local.numpy()[:, None], grid=self._grid, dt=self.dt, fps=self.fps,
+                   substeps=self.substeps, gravity=self.gravity, table_z=self.table_z)
         for name in ("d_c", "k_n", "k_d", "k_f", "mu"):
             hand = row[name] / share if name.startswith("k") else row[name]
             table = (tab[name] / n_all if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
-            out[name] = torch.cat([torch.full((num_points,), hand, dtype=dt), torch.full((n_o,), table, dtype=dt)])
-        out["beta"] = torch.cat([torch.full((num_points,), self.beta, dtype=dt), torch.full((n_o,), 1e5, dtype=dt)])
+            out[name] = np.concatenate([np.full(num_points, float(hand)), np.full(n_o, float(table))])
+        out["beta"] = np.concatenate([np.full(num_points, self.beta), np.full(n_o, 1e5)])
         out["bdc"] = out["beta"] * out["d_c"]
         out["kdt"] = self.dt * out["k_n"] + out["k_d"]
         return out
 
-    def step(self, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor, params: dict, S: dict,
+    def step(self, state: dict, h0: torch.Tensor, h1: torch.Tensor, params: dict, S: dict,
              wrench: torch.Tensor | None = None) -> dict:
-        """One substep. hand (P,3): hand points at the end of the substep; hand_vel (P + table points, 3) their
-        velocity, zero-padded for the table points; params from _point_params (for these P); S from S_step().
-        Linearly implicit in the object's velocity (v, w): the contact forces at the end of the step, linearised,
-        enter M' = M + dt (D + sum_i J_i^T (dt K_i + C_i) J_i)."""
-        kn, kd, kf, mu, beta = params["k_n"], params["k_d"], params["k_f"], params["mu"], params["beta"]
-        dt, x, q, vw = self.dt, state["x"], state["q"], state["vw"]
-        R = ((q[:, None] * q[None]).reshape(16) @ self.q2r).reshape(3, 3)
-        r_h = hand - x
-        d_h, n_h = self.sdf_lookup(r_h @ R + self.com_local)
-        r_t = params["obj"] @ R.T
-        r = torch.cat([r_h, r_t])
-        u = torch.cat([n_h @ -R.T, params["up"]])  # direction of the push on the object
-        d_t = r_t[:, 2] + (x[2] - self.table_z) if self.table_z is not None else params["far"]
-        bpen = params["bdc"] - beta * torch.cat([d_h, d_t])
-        sp = torch.nn.functional.softplus(bpen) / beta
-        act = torch.sigmoid(bpen)
-        vo = hand_vel
-        vn_o = (vo * u).sum(-1, keepdim=True)
-        s = state["s"]
-        s_t = s - (s * u).sum(-1, keepdim=True) * u
-        kfe = (state["sig"] * kf * act)[:, None]
-        f0 = u * (kn * sp + kd * act * vn_o.squeeze(1))[:, None] - kfe * (s_t - dt * (vo - vn_o * u))
-        b = dt * kfe.squeeze(1)
-        jac = torch.cat([self.eye3.expand(len(r), 3, 3), (r @ self.neg_skew).reshape(-1, 3, 3)], -1)  # v + w x r
-        uj = (u[:, None] @ jac).squeeze(1)
-        m, iw = S["mass"], (R * S["inertia_diag"]) @ R.T
-        mass6 = torch.block_diag(m * self.eye3, iw)
-        lhs = mass6 + dt * (torch.einsum("n,nki,nkj->ij", b, jac, jac) + (uj.T * (params["kdt"] * act - b)) @ uj
-                            + S["damping6"])
-        wo = vw[3:]
-        ext = torch.cat([self.gravity * m * self.down, -torch.cross(wo, iw @ wo, dim=-1)])
-        rhs = mass6 @ vw + dt * ((f0[:, None] @ jac).sum(0).squeeze(0) + ext)
-        if wrench is not None:
-            rhs = rhs + dt * wrench
-        vw1 = torch.linalg.solve(lhs, rhs)
-        vpt = jac @ vw1
-        vrel = vpt - vo
-        vrel_n = (vrel * u).sum(-1, keepdim=True)
-        s1 = act[:, None] * (s_t + dt * (vrel - vrel_n * u))
-        fn = torch.relu(kn * (sp - dt * act * (vpt * u).sum(-1)) - kd * act * vrel_n.squeeze(1))
-        ft = kf[:, None] * s1.norm(dim=-1, keepdim=True)
-        lim = (mu * fn)[:, None] + 1e-12
-        ratio = lim * torch.tanh(ft / lim) / (ft + 1e-12)
-        q1 = q + (0.5 * dt) * ((self.q2w @ q).reshape(4, 3) @ vw1[3:])
-        return dict(x=x + dt * vw1[:3], q=q1 / q1.norm(), vw=vw1, s=s1 * ratio, sig=ratio.squeeze(1))
-
-    def S_step(self) -> dict:
-        """S as the step uses it (computed once per rollout)."""
-        S = self.S()
-        S["damping6"] = torch.diag(torch.cat([S["lin_damping"].expand(3), S["ang_damping"].expand(3)]))
-        return S
+        """One frame: `substeps` substeps with the hand points moving linearly from h0 to h1 (P, 3) at velocity
+        (h1 - h0) fps; params from _point_params (for these P), S from S(); wrench (6,) an extra world force / torque
+        about the centre of mass. Linearly implicit in the object's velocity (v, w): the contact forces at the end of
+        each substep, linearised, enter M' = M + dt (D + sum_i J_i^T (dt K_i + C_i) J_i). One autograd node."""
+        out = _Frame.apply(params, state["x"], state["q"], state["vw"], state["s"], state["sig"], h0, h1, S["mass"],
+                           S["inertia_diag"], S["lin_damping"], S["ang_damping"], wrench)
+        return dict(zip(("x", "q", "vw", "s", "sig"), out, strict=True))
 
     def min_sdf(self, hand_points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
         """Per hand point, a lower bound (nearest voxel minus one voxel diagonal) of the smallest signed distance a
@@ -2328,11 +2492,14 @@ class QuasiSim(torch.nn.Module):
             return z.amin(0) < self.table_z + margin
 
     def rollout(self, hand_points: torch.Tensor, row: dict, pos0, quat0, vel0=None, angvel0=None,
-                wrench: torch.Tensor | None = None, cull: bool = True, share: int | None = None) -> dict:
+                wrench: torch.Tensor | None = None, cull: bool = True, share: int | None = None,
+                wrench_fn=None) -> dict:
         """Simulate the object through a hand point trajectory (T, P, 3) [world] under one curriculum row.
 
         Frame 0 is the given state; frames t -> t+1 take `substeps` substeps with hand points linearly interpolated.
         wrench (T-1, 6): an extra world force / torque about the centre of mass per frame (residual physics).
+        wrench_fn(t, state, hand_t, hand_t1) -> (6,): another one, computed (differentiably) from frame t's state
+        and the simulated hand points (P', 3) at frames t and t+1, added to wrench[t].
         cull (with autograd on): only hand points within d_c + 20 smoothing widths of the object, and hull points
         within 1 cm of the table, enter the differentiable pass (the others' forces are < k e^-20, i.e. the result
         is the same): chosen on the previous rollout's trajectory (or a no-grad pass), then checked on this one's
@@ -2341,12 +2508,12 @@ class QuasiSim(torch.nn.Module):
         Returns pos (T,3), quat (T,4) of the mesh frame, the final state, hand_keep (the indices of the hand points
         simulated: every point that can touch the object) and points_simulated (with the table's, when culled)."""
         T, P = hand_points.shape[:2]
-        hand_points = hand_points.to(self.sdf_table.dtype)
+        hand_points = hand_points.to(torch.float64)
         if cull and torch.is_grad_enabled() and P:
             margin, guess = row["d_c"] + 20 / self.beta, self._guess
             if guess is None or len(guess[0]) != T:
                 with torch.no_grad():
-                    out = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, False, share)
+                    out = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, False, share, wrench_fn)
                 guess = (out["pos"], out["quat"])
             keep = torch.zeros(P, dtype=torch.bool)
             tkeep = torch.zeros(len(self.object_points), dtype=torch.bool)
@@ -2356,33 +2523,33 @@ class QuasiSim(torch.nn.Module):
                 if keep.any() and not (need & ~keep).any() and not (tneed & ~tkeep).any():
                     break
                 keep, tkeep = keep | need, tkeep | tneed
-                out = self._rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, share or P, tkeep)
+                out = self._rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, share or P, tkeep,
+                                    wrench_fn)
                 guess = (out["pos"].detach(), out["quat"].detach())
             self._guess = guess
             out["points_simulated"] = int(keep.sum()) + int(tkeep.sum())
             out["hand_keep"] = torch.nonzero(keep).squeeze(1)
             return out
-        out = self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None)
+        out = self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None, wrench_fn)
         out["hand_keep"] = torch.arange(P)
         return out
 
-    def _rollout(self, hand_points, row, pos0, quat0, vel0, angvel0, wrench, share, table_keep) -> dict:
+    def _rollout(self, hand_points, row, pos0, quat0, vel0, angvel0, wrench, share, table_keep, wrench_fn) -> dict:
         T, P = hand_points.shape[:2]
         params = self._point_params(row, P, share, table_keep)
-        S = self.S_step()
-        n_o = len(params["obj"])
-        state = self.init_state(pos0, quat0, vel0, angvel0, P, n_o)
-        hv_all = torch.cat([(hand_points[1:] - hand_points[:-1]) * self.fps,
-                            torch.zeros(T - 1, n_o, 3, dtype=hand_points.dtype)], 1)
-        poses = [self.pose(state)]
+        S = self.S()
+        state = self.init_state(pos0, quat0, vel0, angvel0, P, params["obj"].shape[1])
+        frames = hand_points.unbind(0)  # one autograd node for all frames' slices
+        xs, qs = [state["x"]], [state["q"]]
         for t in range(T - 1):
-            h0, h1, hv = hand_points[t], hand_points[t + 1], hv_all[t]
-            for k in range(self.substeps):
-                hk = h1 if k == self.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / self.substeps)
-                state = self.step(state, hk, hv, params, S, None if wrench is None else wrench[t])
-            poses.append(self.pose(state))
-        pos, quat = zip(*poses, strict=True)
-        return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state)
+            wr = None if wrench is None else wrench[t]
+            if wrench_fn is not None:
+                wr = wrench_fn(t, state, frames[t], frames[t + 1]) + (0 if wr is None else wr)
+            state = self.step(state, frames[t], frames[t + 1], params, S, wr)
+            xs.append(state["x"])
+            qs.append(state["q"])
+        pos, quat = self.pose(dict(x=torch.stack(xs), q=torch.stack(qs)))
+        return dict(pos=pos, quat=quat, state=state)
 
 
 def object_loss(pos: torch.Tensor, quat: torch.Tensor, ref_pos: torch.Tensor, ref_quat: torch.Tensor) -> torch.Tensor:

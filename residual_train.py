@@ -1114,34 +1114,20 @@ class CorrectedSim(torch.nn.Module):
 
     def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
                 use_residual: bool = True, share: int | None = None) -> dict:
-        """share: the point count the contact stiffness is shared over when hand_points is a culled subset."""
-        qs = self.qs
-        row = self.row if row is None else row
-        T, P = hand_points.shape[:2]
-        hand_points = hand_points.to(qs.sdf_table.dtype)
-        # QuasiSim._rollout's loop, with the residual wrench recomputed from the state at each frame (QuasiSim takes
-        # only a precomputed per-frame wrench); test_corrected_sim_without_residual_is_quasisim keeps them in step
-        params = qs._point_params(row, P, share or max(P, 1), None)
-        S = qs.S_step()
-        n_o = len(params["obj"])
-        state = qs.init_state(pos0, quat0, vel0, angvel0, P, n_o)
-        pad = torch.zeros(n_o, 3, dtype=hand_points.dtype)
-        poses, wrenches = [qs.pose(state)], []
-        for t in range(T - 1):
-            h0, h1 = hand_points[t], hand_points[t + 1]
-            hv = (h1 - h0) * qs.fps
-            wr = self.residual(qs, state, h0, hv) if use_residual else torch.zeros(6, dtype=h0.dtype)
-            if wrench is not None:
-                wr = wr + wrench[t]
-            wrenches.append(wr)
-            hv_all = torch.cat([hv, pad])
-            for k in range(qs.substeps):
-                hk = h1 if k == qs.substeps - 1 else h0 + (h1 - h0) * ((k + 1) / qs.substeps)
-                state = qs.step(state, hk, hv_all, params, S, wr if (use_residual or wrench is not None) else None)
-            poses.append(qs.pose(state))
-        pos, quat = zip(*poses, strict=True)
-        return dict(pos=torch.stack(pos), quat=torch.stack(quat), state=state,
-                    wrench=torch.stack(wrenches) if wrenches else torch.zeros(0, 6))
+        """QuasiSim.rollout with every given point simulated (callers pass the subset that can matter) and the
+        residual wrench recomputed from the state at each frame; share: the point count the contact stiffness is
+        shared over when hand_points is such a subset. Also returns the wrench applied per frame (T-1, 6)."""
+        residuals = []
+
+        def residual(t, state, h0, h1):
+            residuals.append(self.residual(self.qs, state, h0, (h1 - h0) * self.qs.fps))
+            return residuals[-1]
+
+        out = self.qs.rollout(hand_points, self.row if row is None else row, pos0, quat0, vel0, angvel0, wrench,
+                              cull=False, share=share, wrench_fn=residual if use_residual else None)
+        applied = torch.stack(residuals) if residuals else torch.zeros(len(hand_points) - 1, 6, dtype=torch.float64)
+        out["wrench"] = applied if wrench is None else applied + wrench
+        return out
 
 
 # ==== CONTROL TRANSFORMATION ====

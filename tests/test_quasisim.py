@@ -126,10 +126,10 @@ def test_stiffest_stage_does_not_gain_energy():
     tilt = torch.tensor([math.cos(0.2), math.sin(0.2), 0.0, 0.0], dtype=torch.float64)
     T = 60
     sim_state = sim.init_state(pos + torch.tensor([0, 0, 0.05], dtype=torch.float64), tilt, num_points=1)
-    S = sim.S_step()
-    S["damping6"] = torch.zeros(6, 6, dtype=torch.float64)
+    zero = torch.zeros((), dtype=torch.float64)
+    S = dict(sim.S(), lin_damping=zero, ang_damping=zero)
     params = sim._point_params(STIFF, 1, 1)
-    hand, hv = torch.ones(1, 3, dtype=torch.float64), torch.zeros(1 + len(sim.object_points), 3, dtype=torch.float64)
+    hand = torch.ones(1, 3, dtype=torch.float64)
     m, inertia = S["mass"].item(), S["inertia_diag"].detach()
 
     def energy(s):
@@ -139,8 +139,8 @@ def test_stiffest_stage_does_not_gain_energy():
 
     e0 = energy(sim_state).item()
     with torch.no_grad():
-        for _ in range(T * sim.substeps):
-            sim_state = sim.step(sim_state, hand, hv, params, S)
+        for _ in range(T):
+            sim_state = sim.step(sim_state, hand, hand, params, S)
             assert energy(sim_state).item() <= e0 + 1e-6
     assert sim_state["vw"].norm() < 0.05  # it came to rest on the table
 
@@ -202,6 +202,21 @@ def test_culling_changes_nothing():
     ga = torch.autograd.grad(a["pos"].sum(), pts)[0]
     gb = torch.autograd.grad(b["pos"].sum(), pts)[0]
     assert torch.allclose(ga, gb, atol=1e-10)
+
+
+def test_wrench_fn_hook_equals_a_precomputed_wrench():
+    """The per-frame hook (CorrectedSim's residual wrench) is the same force as the wrench argument, gradients too."""
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = push_scene(sim, T=8)
+    w = torch.tensor(np.random.default_rng(4).normal(scale=0.3, size=(7, 6)), requires_grad=True)
+    a = sim.rollout(hand, SOFT, pos, quat, wrench=w, cull=False)
+    b = sim.rollout(hand, SOFT, pos, quat, cull=False, wrench_fn=lambda t, state, h0, h1: w[t] * state["q"].norm())
+    plain = sim.rollout(hand, SOFT, pos, quat, cull=False)
+    assert (a["pos"] - plain["pos"]).abs().max() > 1e-4  # the wrench matters
+    assert torch.allclose(a["pos"], b["pos"], atol=1e-13) and torch.allclose(a["quat"], b["quat"], atol=1e-13)
+    ga, gb = (torch.autograd.grad(o["pos"].sum() + o["quat"][-1, 1], w)[0] for o in (a, b))
+    assert torch.allclose(ga, gb, atol=1e-10) and ga.abs().max() > 1e-3
 
 
 def test_identification_recovers_known_S():
