@@ -26,14 +26,17 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
 - Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
   (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training
   window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
-  quasi simulator's contact stays QuasiSim's; CorrectedSim repeats its rollout loop to add a wrench recomputed from
-  the state each frame. Measured world-model gain is not the 30 % cut asked for: the held-out mean error is made by a
-  few lift windows where the analytic quasi sim spins the object 90-160 deg in 10 frames (the target: 7-15 deg);
-  a free per-frame wrench of <= 2 m g fixes such a window, but the networks fitted on random buffer windows move
-  held-out translation error by -43..+120 % and rotation by -20..+141 % between 25-step checkpoints (lead_qs,
-  --lr 3e-3), so the fit keeps the checkpoint best on a held-out buffer trajectory; that choice still does not
-  carry over reliably to fresh rollouts of the refined controls (lead_qs, --lr 3e-3: translation error 14 % lower,
-  rotation 34 % higher). Identifying S at the same time (--lr-S) made it worse.
+  quasi simulator's contact stays QuasiSim's; CorrectedSim adds the residual wrench, recomputed from the state each
+  frame, through QuasiSim.rollout's wrench_fn hook. The held-out mean error is made by a few lift windows where the analytic quasi sim drops
+  the held box and tumbles it 90-170 deg in 10 frames (target: 7-15 deg). Free 19-frame rollouts have per-window
+  gradient norms 3e-4 .. 9e5 and did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %). Teacher forcing
+  (--reset-every 3) + per-window unit gradients (--grad-norm unit), lr 1e-3, on a fixed buffer of 6 rollouts
+  around the quickstart transfer's controls, 3 fresh held-out rollouts: rotation error 38.4 -> 12.2 deg (-68 %),
+  translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO
+  bin: -13 % / -16 % at 100 steps, then worse (not solved). In the full loop (2 x 100 steps, buffer around
+  changing plans) that gain does not appear yet (quickstart: -122 % / -73 %). Residual wrench bounded at
+  RESIDUAL_LIMIT m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time
+  (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
@@ -110,9 +113,15 @@ class Args:
     """world-model training rollout length in frames (seed 19)"""
     fit_steps: int = 100
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
-    lr: float = 1e-4
-    """RAdam learning rate of the residual networks (seed 1e-4). In this budget 1e-4 barely moves them (outputs stay
-    ~1 % of m g); 3e-3 learns but does not generalise reliably (see the module notes)"""
+    reset_every: int = 3
+    """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
+    many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
+    roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not"""
+    grad_norm: str = "unit"
+    """per-window gradient normalisation of the world-model fit: unit (norm 1 for every window) | clip (norm <= 1)"""
+    lr: float = 1e-3
+    """RAdam learning rate of the residual networks (seed 1e-4: in this budget it barely moves them, outputs stay
+    ~1 % of m g)"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
@@ -132,8 +141,9 @@ class Args:
     """weight of hand-object penetration (per mm^2) in control optimisation"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
-    eval_rollouts: int = 2
-    """held-out target rollouts (fresh noise) for the world-model accuracy figures"""
+    eval_rollouts: int = 3
+    """held-out target rollouts (fresh noise) for the world-model accuracy figures (one rollout's mean is made by a
+    handful of its lift windows)"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
@@ -1084,7 +1094,21 @@ class ResidualPhysics(torch.nn.Module):
         g = self.glob(feats, torch.cat([gh_ok, go_ok], 1), extra)[0]
         force = force + g[:3] * self.force_scale
         torque = torque + g[3:] * self.torque_scale
-        return torch.cat([R @ force, R @ torque])
+        return torch.cat([R @ soft_limit(force, RESIDUAL_LIMIT * self.force_scale),
+                          R @ soft_limit(torque, RESIDUAL_LIMIT * self.torque_scale)])
+
+
+# Bound of the residual wrench, in units of m g (force) and m g 5 cm (torque): a free per-frame wrench of <= 2 m g
+# fixes the worst held-out window (153 -> 1.5 deg); unbounded, networks fitted on short teacher-forced windows
+# met states off their training data in the 76-frame control-optimisation rollout and blew it up (non-finite).
+RESIDUAL_LIMIT = 2.0
+
+
+def soft_limit(x: torch.Tensor, limit: float) -> torch.Tensor:
+    """x scaled to norm limit * tanh(|x| / limit): the identity near 0 (zero-initialised networks start as the
+    analytic simulator with the same gradients), never above limit."""
+    n = x.norm().clamp(min=1e-12)
+    return x * (limit * torch.tanh(n / limit) / n)
 
 
 class CorrectedSim(torch.nn.Module):
@@ -1242,14 +1266,41 @@ def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_r
     return loss, 100 * dp.detach(), rot_deg, out
 
 
+def window_loss(st: Stage3, states: np.ndarray, t0: int, length: int, reset_every: int = 3) -> torch.Tensor:
+    """world_model_loss of a training window with teacher forcing: the quasi simulator's object state restarts from
+    the buffer's every `reset_every` frames (0: one rollout through the whole window), chunk losses weighted by
+    their frame counts. Why: through the stiff contact a rollout's gradient grows with its length (per-window norms
+    1e-3 .. 1e3 over 3 frames, .. 1e6 over 19), and where the analytic simulator drops a held object it tumbles it
+    chaotically; over a few frames the same error is a plain, learnable fall."""
+    k = reset_every if reset_every > 0 else length
+    chunks = [(t, min(k, t0 + length - t)) for t in range(t0, t0 + length, k)]
+    return sum(world_model_loss(st, states, t, n)[0] * n for t, n in chunks) / length
+
+
+GRAD_NORMS = ("unit", "clip")
+
+
+def normalise_grads(params: list, how: str) -> float:
+    """Per-window gradient normalisation before the optimiser step: unit (every window's gradient scaled to norm 1,
+    so a few chaotic windows with norms 1e3 times the rest do not drown the others in RAdam's moments) | clip (to
+    norm <= 1, which only bounds RAdam's SGD warm-up steps). Returns the norm before."""
+    norm = float(torch.nn.utils.clip_grad_norm_(params, 1.0 if how == "clip" else float("inf")))
+    if how == "unit" and norm > 0:
+        for p in params:
+            if p.grad is not None:
+                p.grad.div_(norm)
+    return norm
+
+
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
-                    val_length: int = 10, val_every: int = 25) -> dict:
-    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows, with early
+                    val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit") -> dict:
+    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (window_loss,
+    teacher forcing every reset_every frames; gradients normalised per window, normalise_grads), with early
     stopping: the last buffer trajectory is held out (when there are several) and the networks keep the state with
-    the lowest loss on its val_length-frame windows, checked every val_every steps. Single random windows say
-    nothing about progress (the analytic simulator's own loss ranges over 0..400 between windows, and gradient
-    norms over 1e-4..1e6 through the stiff contact), and the fit can make held-out transitions worse, so the kept
-    state starts as the one it was given: never worse on the held-out trajectory than before this fit.
+    the lowest loss on its val_length-frame windows (free rollouts, as the held-out evaluation), checked every
+    val_every steps. Single random windows say nothing about progress (the analytic simulator's own loss ranges
+    over 0..400 between windows), and the fit can make held-out transitions worse, so the kept state starts as the
+    one it was given: never worse on the held-out trajectory than before this fit.
     Returns that held-out loss before ("first") and at the kept state ("last")."""
     held = len(buf.states) > 1
     train = [w for w in buf.windows(length) if not held or w[0] < len(buf.states) - 1]
@@ -1270,12 +1321,12 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     for k in range(steps):
         i, t0 = train[rng.integers(len(train))]
         n = min(length, len(buf.ctrls[i]) - t0)
-        loss, _, _, _ = world_model_loss(st, buf.states[i], t0, n)
+        loss = window_loss(st, buf.states[i], t0, n, reset_every)
         if not torch.isfinite(loss):
             raise SimDiverged("world-model loss is not finite")
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)  # bounds RAdam's SGD warm-up steps
+        writer.add_scalar("fit/grad_norm", normalise_grads(params, grad_norm), step0 + k)
         opt.step()
         losses.append(loss.item())
         writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
@@ -1475,8 +1526,20 @@ def plot_fig7(wm: dict, path: str) -> None:
     plt.close(fig)
 
 
+def tracking_score(st: Stage3, states: np.ndarray) -> float:
+    """How far a target-simulator rollout (T, nq_hand + 13) is from the demo's object motion: the mean over frames
+    of translation / 2 cm + rotation / 10 deg (the S1 success level as the unit)."""
+    n = st.sim.nq_hand
+    trans_cm = 100 * np.linalg.norm(states[:, n:n + 3] - st.demo.object_pos, axis=-1)
+    rot_deg = qt.rotation_error_deg(np.asarray(st.demo.object_quat, np.float64), states[:, n + 3:n + 7])
+    return float((trans_cm / 2 + rot_deg / 10).mean())
+
+
 def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
-    """The seed A.3 loop. Returns refined PD targets (T, nu), planned q, timing split and training log."""
+    """The seed A.3 loop. Returns refined PD targets (T, nu), planned q, timing split and training log. The plan
+    returned is the one whose clean rollout in the target simulator tracked the demo best (tracking_score): the
+    target simulator is the judge, and a control optimisation in an imperfect corrected model can make the plan
+    worse there (quickstart, H-res: open-loop rotation error 10.7 -> 22.7 deg)."""
     rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
     sim, corrected = st.sim, st.corrected
@@ -1497,7 +1560,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
         cpu[name + "_cpu_s"] += time.process_time() - c
         return time.perf_counter(), time.process_time()
 
-    history = []
+    history, best = [], dict(score=float("inf"))
     obj_pos = torch.as_tensor(st.demo.object_pos, dtype=torch.float64)
     obj_quat = torch.as_tensor(st.demo.object_quat, dtype=torch.float64)
     for it in range(args.iterations):
@@ -1505,10 +1568,16 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
             ctrl = target_ctrl(st, qt.project_qpos(st.hand, q_plan), obj_pos, obj_quat).numpy()
         t, c = time.perf_counter(), time.process_time()
         ctrls = exploration(ctrl, args.rollouts_per_iter, args.explore_std, scale, rng)
-        buf.add(collect(sim, ctrls, args.threads), ctrls)
+        states = collect(sim, ctrls, args.threads)
+        buf.add(states, ctrls)
+        sampled = ctrl
+        score = tracking_score(st, states[0])
+        if score < best["score"]:
+            best = dict(score=score, iteration=it, ctrl=ctrl, q=qt.project_qpos(st.hand, q_plan).detach().clone(),
+                        pos=obj_pos, quat=obj_quat)
         t, c = clock("collect", t, c)
         fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps,
-                              args.eval_length)
+                              args.eval_length, reset_every=args.reset_every, grad_norm=args.grad_norm)
         t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
         t, c = clock("fit_control", t, c)
@@ -1517,15 +1586,20 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
         if opt:
             obj_pos, obj_quat = opt.pop("object_pos"), opt.pop("object_quat")
         clock("optimise_controls", t, c)
-        row = dict(iteration=it, buffer=len(buf), world_model=fit, control=fitc, controls=opt)
+        row = dict(iteration=it, buffer=len(buf), world_model=fit, control=fitc, controls=opt, target_score=score)
         history.append(row)
         writer.add_scalar("loop/buffer", len(buf), it)
         log(json.dumps(row))
     with torch.no_grad():
         q_final = qt.project_qpos(st.hand, q_plan)
         ctrl = target_ctrl(st, q_final, obj_pos, obj_quat).numpy()
-    return dict(ctrl=ctrl, q_plan=q_final.numpy(), object_plan=dict(pos=obj_pos, quat=obj_quat),
-                timing=dict(timing, **cpu), history=history, buffer=buf)
+    score = tracking_score(st, collect(sim, ctrl[None, 1:], 1)[0])
+    if score < best["score"]:
+        best = dict(score=score, iteration=args.iterations, ctrl=ctrl, q=q_final, pos=obj_pos, quat=obj_quat)
+    log(json.dumps({"kept_plan_of_iteration": best["iteration"], "target_score": best["score"]}))
+    return dict(ctrl=best["ctrl"], q_plan=best["q"].numpy(), object_plan=dict(pos=best["pos"], quat=best["quat"]),
+                timing=dict(timing, **cpu), history=history, buffer=buf, sampled_ctrl=sampled,
+                kept_iteration=best["iteration"])
 
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
@@ -1593,6 +1667,9 @@ def main(args: Args) -> dict:
     torch.set_num_threads(1)  # the loop is many small ops: extra torch threads only contend (measured ~10x)
     if args.sim not in SIMS:
         raise qt.InputError(f"--sim must be one of {SIMS}, got {args.sim!r}")
+    if args.grad_norm not in GRAD_NORMS or args.reset_every < 0 or args.iterations < 1:
+        raise qt.InputError(f"--grad-norm must be one of {GRAD_NORMS} (got {args.grad_norm!r}), --reset-every >= 0 "
+                            f"(got {args.reset_every}), --iterations >= 1 (got {args.iterations})")
     transfer = load_transfer(args.transfer)
     demo = demo_of(transfer, args.transfer)
     if not demo.has_object:
@@ -1619,10 +1696,17 @@ def main(args: Args) -> dict:
     res = run_stage3(st, args, writer)
     stage3_s, stage3_cpu_s = time.perf_counter() - t, time.process_time() - c
     after = replay_metrics(sim, demo, hand, res["ctrl"])
+    # Held-out world-model figures on two sets of fresh target rollouts: around the controls the last iteration
+    # sampled (the buffer's distribution, fresh noise; its clean copy is in the buffer, so left out), and around the
+    # refined controls, which the last control optimisation chose in the corrected simulator and the buffer never
+    # saw (there the optimiser exploits the model's errors: quickstart, this default: rot -32 %, trans -49 %).
     rng = np.random.default_rng(args.seed + 1)
-    held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, ctrl_scale_of(sim.model), rng),
+    scale = ctrl_scale_of(sim.model)
+    held = collect(sim, exploration(res["sampled_ctrl"], args.eval_rollouts + 1, args.explore_std, scale, rng)[1:],
                    args.threads)
     wm = evaluate_world_model(st, list(held), args.eval_length, S0=S0)
+    held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, scale, rng), args.threads)
+    wm_refined = evaluate_world_model(st, list(held), args.eval_length, S0=S0)
     plot_fig7(wm, os.path.join(out_dir, "fig7_residual_share.png"))
     for k, v in after.items():
         writer.add_scalar(f"replay_after/{k}", v, 0)
@@ -1643,9 +1727,10 @@ def main(args: Args) -> dict:
               quasi=dict(vertices=torch.as_tensor(demo.object_vertices), faces=torch.as_tensor(demo.object_faces),
                          fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
                          sdf_spacing=float(st.qs.sdf["spacing"])),
-              log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"]))
+              log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"],
+                       world_model_refined=wm_refined["mean"]))
     qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))
-    result = dict(after, before=before, world_model=wm["mean"],
+    result = dict(after, before=before, world_model=wm["mean"], world_model_refined=wm_refined["mean"],
                   timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s, stage3_cpu_s=stage3_cpu_s),
                   wall_s=time.perf_counter() - t_start, run=out_dir)
     writer.close()
@@ -1661,6 +1746,6 @@ if __name__ == "__main__":
     except qt.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
-    except SimDiverged as e:
+    except (SimDiverged, FloatingPointError) as e:  # the quasi simulator raises FloatingPointError on a NaN state
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)

@@ -262,6 +262,48 @@ def push_stage3(hand, sim_name="mujoco", **kw):
     return tr, rt.build_stage3(tr, hand, demo, sim, args), args
 
 
+def test_teacher_forcing_restarts_from_the_buffer(hand):
+    """window_loss with reset_every k is the frame-weighted mean of free rollouts of k frames, each starting from the
+    buffer's state; 0 is one free rollout through the window; and the restarts change the loss where the quasi sim
+    drifts from the target (the pushed box)."""
+    tr, st, _ = push_stage3(hand)
+    ctrls = rt.exploration(tr["ctrl"].numpy(), 1, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
+    states = rt.collect(st.sim, ctrls)[0]
+    with torch.no_grad():
+        def free(t, n):
+            return float(rt.world_model_loss(st, states, t, n)[0])
+
+        assert float(rt.window_loss(st, states, 1, 9, 0)) == pytest.approx(free(1, 9), rel=1e-12)
+        chunked = (4 * free(1, 4) + 4 * free(5, 4) + free(9, 1)) / 9
+        assert float(rt.window_loss(st, states, 1, 9, 4)) == pytest.approx(chunked, rel=1e-12)
+        assert abs(float(rt.window_loss(st, states, 1, 9, 2)) - free(1, 9)) > 0.05 * free(1, 9)
+
+
+def test_residual_wrench_is_bounded(hand):
+    """However large the networks' outputs, the residual force stays <= RESIDUAL_LIMIT m g (and the torque <=
+    RESIDUAL_LIMIT m g 5 cm); small outputs pass unchanged."""
+    x = torch.tensor([3e-4, -4e-4, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(rt.soft_limit(x, 2.0), x)
+    _, st, _ = push_stage3(hand)
+    res = st.corrected.residual
+    with torch.no_grad():
+        res.glob.head[-1].bias.fill_(1e6)
+        state = st.qs.init_state(torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
+        hand_pts = torch.tensor([[0.07, 0.0, 0.05], [0.2, 0.0, 0.3]], dtype=torch.float64)
+        w = res(st.qs, state, hand_pts, torch.zeros_like(hand_pts))
+    assert float(w[:3].norm()) == pytest.approx(rt.RESIDUAL_LIMIT * res.force_scale, rel=1e-6)
+    assert float(w[3:].norm()) == pytest.approx(rt.RESIDUAL_LIMIT * res.torque_scale, rel=1e-6)
+
+
+def test_normalise_grads_per_window():
+    """unit scales every window's gradient to norm 1 (tiny ones up, huge ones down); clip only shrinks."""
+    p = [torch.nn.Parameter(torch.zeros(3)), torch.nn.Parameter(torch.zeros(2))]
+    for scale, how, after in ((1e-3, "unit", 1.0), (1e4, "unit", 1.0), (1e-3, "clip", 5e-3), (1e4, "clip", 1.0)):
+        p[0].grad, p[1].grad = torch.tensor([3.0, 0, 0]) * scale, torch.tensor([0, 4.0]) * scale
+        assert rt.normalise_grads(p, how) == pytest.approx(5 * scale)
+        assert float(torch.cat([q.grad for q in p]).norm()) == pytest.approx(after)
+
+
 def test_residual_fit_reduces_world_model_loss(hand):
     """On a small buffer the residual networks (zero at start = the analytic quasi sim) must lower the loss of
     tracking the buffer's transitions; the buffer keeps only its last `capacity` transitions."""
@@ -281,14 +323,15 @@ def test_residual_fit_reduces_world_model_loss(hand):
             return float(rt.world_model_loss(st, buf.states[0], 0, 5)[0])
 
     before = loss()
-    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-2)
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-1)
     rt.fit_world_model(st, buf, opt, 25, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None), 0)
-    assert loss() < 0.97 * before  # measured: 5.26 -> 4.95
+    assert loss() < 0.97 * before  # measured: 6.29 -> 5.96 (lr 3e-2: 6.17)
 
 
 def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectory(hand):
-    """With several buffer trajectories the last is held out: the fit must lower the loss on it (measured
-    0.958 -> 0.908) and leave the networks in the state it reports, never one worse than where it started."""
+    """With several buffer trajectories the last is held out: the fit must lower the loss on it (measured, teacher
+    forcing every frame: 1.321 -> 0.973; free 5-frame rollouts make no progress here) and leave the networks in the
+    state it reports, never one worse than where it started."""
     torch.manual_seed(0)
     tr, st, _ = push_stage3(hand)
     ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))[:, :5]
@@ -296,7 +339,7 @@ def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectory(hand):
     buf.add(rt.collect(st.sim, ctrls), ctrls)
     opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-2)
     fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None),
-                             0, val_length=5, val_every=5)
+                             0, val_length=5, val_every=5, reset_every=1)
     with torch.no_grad():
         held = float(rt.world_model_loss(st, buf.states[-1], 0, 5)[0])
     assert held == pytest.approx(fit["last"], rel=1e-9)
@@ -340,6 +383,14 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
     torch.testing.assert_close(ctrl, ck["ctrl"])
 
 
+@pytest.mark.parametrize("bad", [dict(grad_norm="adam"), dict(reset_every=-1), dict(iterations=0)])
+def test_bad_loop_args_are_input_errors(tmp_path, monkeypatch, bad):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(rt.qt.InputError, match=next(iter(bad)).replace("_", "-")):
+        rt.main(rt.Args(transfer=str(tmp_path / "missing.pt"), run_name="r", **bad))
+    assert not (tmp_path / "runs").exists()
+
+
 def test_bad_transfer_is_input_error(tmp_path):
     bad = tmp_path / "x.pt"
     torch.save({"kind": "mpc"}, bad)
@@ -350,8 +401,8 @@ def test_bad_transfer_is_input_error(tmp_path):
 
 
 def test_corrected_sim_without_residual_is_quasisim(hand):
-    """CorrectedSim repeats QuasiSim's rollout loop (to add a state-dependent wrench each frame): without the
-    residual it must give QuasiSim.rollout's trajectory."""
+    """CorrectedSim adds a state-dependent wrench each frame through QuasiSim.rollout's hook: without the residual
+    it must give QuasiSim.rollout's own trajectory."""
     tr, st, _ = push_stage3(hand)
     q = torch.as_tensor(tr["robot_qpos"], dtype=torch.float64)
     pts = st.fk.transform_points(q, st.point_body, st.point_local)
@@ -363,3 +414,14 @@ def test_corrected_sim_without_residual_is_quasisim(hand):
     assert float((ref["pos"][-1] - ref["pos"][0]).norm()) > 0.01  # the push moves the box in the quasi sim too
     torch.testing.assert_close(ours["pos"], ref["pos"])
     torch.testing.assert_close(ours["quat"], ref["quat"])
+
+
+def test_tracking_score_is_zero_on_the_demo_and_counts_success_level_units(demo):
+    """The stage-3 loop keeps the plan whose target rollout scores best: 0 on the demo's own motion, and a 2 cm
+    offset in every frame (one S1 unit) scores 1."""
+    st = SimpleNamespace(sim=SimpleNamespace(nq_hand=2), demo=demo)
+    states = np.concatenate([np.zeros((demo.num_frames, 2)), demo.object_pos, demo.object_quat,
+                             np.zeros((demo.num_frames, 6))], 1)
+    assert rt.tracking_score(st, states) == pytest.approx(0.0, abs=1e-6)
+    states[:, 2] += 0.02
+    assert rt.tracking_score(st, states) == pytest.approx(1.0, rel=1e-6)
