@@ -110,6 +110,11 @@ class Args:
     """sampling noise std of the hand's root rotation targets (rad)"""
     noise_finger: float = 0.1
     """sampling noise std of the finger joint targets, as a fraction of each actuator's control range"""
+    noise_knots: int = 0
+    """the sampling noise is drawn at this many knots over the horizon and linearly interpolated between them, so a
+    sample is a coherent motion rather than per-frame jitter (< 2 or >= horizon: independent noise every frame).
+    Measured with --noise-finger 0.2, rot / trans: TACO 20:80 34.9 deg / 10.7 cm at 3 knots vs 27.5 / 6.1 white;
+    synthetic lift box 4.0 / 0.80 vs 8.6 / 1.18: no consistent gain, so off by default"""
     threads: int = 0
     """threads for mujoco.rollout (0: all cores)"""
 
@@ -243,7 +248,7 @@ class SamplingPlanner:
         nominal = self.nominal[frames]
         prev = data.ctrl.copy()  # the targets held now: smoothness is measured from them
         for _ in range(a.iterations):
-            eps = self.rng.standard_normal((a.samples - 1, H, self.model.nu)) * self.noise
+            eps = self.sample_noise()
             U = np.clip(np.concatenate([self.plan[None], self.plan[None] + eps]), self.lo, self.hi)
             states, _ = self.roller.rollout(
                 self.model, self.datas, state[None], np.repeat(U, self.spf, axis=1), initial_warmstart=warm[None]
@@ -262,6 +267,18 @@ class SamplingPlanner:
         u = self.plan[0].copy()
         self.plan = np.concatenate([self.plan[1:], self.nominal[min(n + 1 + H, T - 1)][None]])
         return u
+
+    def sample_noise(self) -> np.ndarray:
+        """(samples - 1, horizon, nu) perturbations of the plan, white or interpolated between knots."""
+        a, H = self.args, self.args.horizon
+        knots = a.noise_knots if 2 <= a.noise_knots < H else H
+        eps = self.rng.standard_normal((a.samples - 1, knots, self.model.nu)) * self.noise
+        if knots == H:
+            return eps
+        at = np.linspace(0, knots - 1, H)
+        lo = np.minimum(at.astype(int), knots - 2)
+        w = (at - lo)[None, :, None]
+        return (1 - w) * eps[:, lo] + w * eps[:, lo + 1]
 
     def cost(self, qpos: np.ndarray, U: np.ndarray, frames, prev, nominal) -> np.ndarray:
         K, H, _ = qpos.shape
