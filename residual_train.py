@@ -24,19 +24,18 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   cavity the fingers are in and pushes the bin away at frame 0; CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s
   once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.4 cm).
 - Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
-  (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training
-  window with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The
-  quasi simulator's contact stays QuasiSim's; CorrectedSim adds the residual wrench, recomputed from the state each
-  frame, through QuasiSim.rollout's wrench_fn hook. The held-out mean error is made by a few lift windows where the analytic quasi sim drops
-  the held box and tumbles it 90-170 deg in 10 frames (target: 7-15 deg). Free 19-frame rollouts have per-window
-  gradient norms 3e-4 .. 9e5 and did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %). Teacher forcing
-  (--reset-every 3) + per-window unit gradients (--grad-norm unit), lr 1e-3, on a fixed buffer of 6 rollouts
+  (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training window
+  with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The quasi
+  simulator's contact stays QuasiSim's; CorrectedSim adds the residual wrench, recomputed from the state each frame,
+  through QuasiSim.rollout's wrench_fn hook. The held-out mean error is made by a few lift windows where the analytic
+  quasi sim drops the held box and tumbles it 90-170 deg in 10 frames (target: 7-15 deg). Free 19-frame rollouts have
+  per-window gradient norms 3e-4 .. 9e5 and did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %). Teacher
+  forcing (--reset-every 3) + per-window unit gradients (--grad-norm unit), lr 1e-3, on a fixed buffer of 6 rollouts
   around the quickstart transfer's controls, 3 fresh held-out rollouts: rotation error 38.4 -> 12.2 deg (-68 %),
-  translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO
-  bin: -13 % / -16 % at 100 steps, then worse (not solved). In the full loop (2 x 100 steps, buffer around
-  changing plans) that gain does not appear yet (quickstart: -122 % / -73 %). Residual wrench bounded at
-  RESIDUAL_LIMIT m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time
-  (--lr-S) made it worse.
+  translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO bin:
+  -13 % / -16 % at 100 steps, then worse (not solved). In the full loop (2 x 100 steps, buffer around changing plans)
+  that gain does not appear yet (quickstart: -122 % / -73 %). Residual wrench bounded at RESIDUAL_LIMIT m g:
+  unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
