@@ -34,8 +34,8 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   around the quickstart transfer's controls, 3 fresh held-out rollouts: rotation error 38.4 -> 12.2 deg (-68 %),
   translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO bin:
   -13 % / -16 % at 100 steps, then worse (not solved). In the full loop (2 x 100 steps, buffer around changing plans)
-  that gain does not appear yet (quickstart: -122 % / -73 %). Residual wrench bounded at RESIDUAL_LIMIT m g:
-  unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
+  that gain does not appear yet (quickstart: errors +122 % / +73 %, worse). Residual wrench bounded at RESIDUAL_LIMIT
+  m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
