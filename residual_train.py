@@ -322,7 +322,7 @@ class TargetSim:
             self.q0, self.start_penetration_mm = self._separated(self.q0, phys.start_clearance)
         self._points = None
 
-    def _separated(self, q: np.ndarray, clearance: float, iters: int = 30) -> tuple[np.ndarray, tuple]:
+    def _separated(self, q: np.ndarray, clearance: float, iters: int = 60) -> tuple[np.ndarray, tuple]:
         """The hand's start pose moved out of the object: a recorded grasp interpenetrates the object (the human's
         skin is soft, the robot's links are thicker), and MuJoCo would resolve that by kicking the object away at the
         first step. Damped least squares on the hand-object contact Jacobians, joint limits held; the object stays
@@ -331,6 +331,10 @@ class TargetSim:
         dof = m.jnt_dofadr[self.joint_ids]
         lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
         jac, first = np.zeros((3, m.nv)), 0.0
+        # the least-change step moves the fingers before the whole hand (root columns weighted down), and no joint
+        # more than 2 mm / 0.02 rad per iteration: many contact rows make the step ill-conditioned
+        weight = np.where(np.arange(len(q)) < 6, 0.1, 1.0)
+        max_step = np.where(m.jnt_type[self.joint_ids] == mujoco.mjtJoint.mjJNT_SLIDE, 0.002, 0.02)
         for it in range(iters + 1):
             d.qpos[self.hand_qpos_adr] = q
             mujoco.mj_forward(m, d)
@@ -350,8 +354,9 @@ class TargetSim:
             first = depth if it == 0 else first
             if not rows or it == iters:
                 break
-            J, e = np.asarray(rows), np.asarray(gaps)
-            q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(len(e)), e), lo, hi)
+            J, e = np.asarray(rows) * weight, np.asarray(gaps)
+            dq = weight * (J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(len(e)), e))
+            q = np.clip(q + dq * min(1.0, float(np.min(max_step / (np.abs(dq) + 1e-12)))), lo, hi)
         return q, (first, depth)
 
     # shared helpers -----------------------------------------------------------------------------------------------

@@ -60,4 +60,5 @@ def test_a_start_pose_inside_the_object_is_moved_out_of_it():
     assert np.array_equal(kept.q0, q0) and kept.penetration_mm() > 5.0
     before, after = moved.start_penetration_mm
     assert before > 5.0 and after == 0.0 and moved.penetration_mm() < 0.5
+    assert np.abs(moved.q0[:3] - q0[:3]).max() < 0.03  # moved out, not thrown away (an ill-conditioned step did)
     assert np.allclose(moved.object_pose()[0], demo.object_pos[0], atol=1e-6)
