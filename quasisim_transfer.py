@@ -2588,6 +2588,7 @@ def identify_S(sim: QuasiSim, rollout, ref_pos: torch.Tensor, ref_quat: torch.Te
 # control optimisation (S fixed). Controls are the joint targets per frame; the hand follows them kinematically.
 
 TRANSFER_VERSION = 1
+LOST_CM = 2.0  # a stage's simulated object that stays this far [cm] from its reference is lost (metric lost_frame)
 
 
 def point_trajectory(fk: TorchFK, body: torch.Tensor, local: torch.Tensor, q: torch.Tensor,
@@ -2725,20 +2726,56 @@ class TransferProblem:
                 + a.w_smooth * terms["smooth"] + a.w_pen * terms["pen"] + a.w_act * terms["act"])
         return loss, {k: float(v.detach()) for k, v in terms.items()}, dict(out=out, pts=pts, q=q, depth=depth)
 
+    def curriculum_row(self, hand: Hand, fk: TorchFK, body, local, q: torch.Tensor, row: dict, label: str,
+                       writer=None, tag: str = "") -> dict:
+        """One articulated simulator of stage 3: identify S with the controls fixed, then optimise the controls q
+        (in place, best iterate kept) with S fixed. Returns the stage entry (opt / ident logs, metrics, trajectory)."""
+        a = self.args
+        self.sim._guess = None
+
+        def s_closure():
+            loss, terms, _ = self.losses(hand, fk, body, local, q.detach(), None, row, "keypoints")
+            return loss, terms
+        ident = optimise([dict(params=self.sim.S_parameters(), lr=a.lr_s)], s_closure, a.s_iters, a.patience, a.tol,
+                         f"{label} identify S", writer, f"{tag}_S")
+
+        def closure():
+            loss, terms, _ = self.losses(hand, fk, body, local, q, None, row, "keypoints")
+            return loss, terms
+        opt_log = optimise([dict(params=[q], lr=a.lr)], closure, a.ctrl_iters, a.patience, a.tol, f"{label} controls",
+                           writer, f"{tag}_ctrl")
+        with torch.no_grad():
+            _, _, res = self.losses(hand, fk, body, local, q, None, row, "keypoints")
+        return dict(q=q.detach().clone(), row=row, opt=opt_log, ident=ident, S=_S_plain(self.sim),
+                    metrics=self.metrics(hand, fk, res["q"], res["pts"], res["out"], res["depth"], row),
+                    object_pos=res["out"]["pos"].detach(), object_quat=res["out"]["quat"].detach())
+
     @staticmethod
     def keypoint_sites(hand: Hand) -> tuple[list[str], np.ndarray]:
         if hand.name == "human":
             return list(HUMAN_KEYPOINT_SITES), np.arange(21)
         return list(hand.keypoint_sites), np.asarray(hand.human_keypoint_index)
 
-    def metrics(self, hand: Hand, fk: TorchFK, q: torch.Tensor, pts: torch.Tensor, out: dict, depth) -> dict:
+    def metrics(self, hand: Hand, fk: TorchFK, q: torch.Tensor, pts: torch.Tensor, out: dict, depth, row: dict
+                ) -> dict:
+        """DESIGN §7 metrics plus why an object is lost (the simulator's grip at this row): lost_frame, the frame
+        from which on the simulated object stays LOST_CM from its reference (T if never); contact_points, points within
+        d_c of the simulated object (mean over frames); grip_n, the sum of their normal-force magnitudes [N] (median
+        over frames), against weight_n = m g: friction can carry at most mu grip_n."""
         with torch.no_grad():
             kp = fk.site_positions(q, list(hand.keypoint_sites)).numpy()
+            d, _ = self.sim.sdf_lookup(self.sim.object_frame(pts, out["pos"], out["quat"]).reshape(-1, 3))
+            d = d.reshape(pts.shape[:2])
+            beta = self.sim.beta
+            grip = row["k_n"] / pts.shape[1] * torch.nn.functional.softplus(beta * (row["d_c"] - d)) / beta
+            weight = float(self.sim.S()["mass"]) * self.sim.gravity
         pen = depth.detach().amax(1).numpy() * 1000.0 if depth.shape[1] else np.zeros(self.T)
         m = compute_metrics(self.demo, out["pos"].detach().numpy(), out["quat"].detach().numpy(), kp,
                             hand.human_keypoint_index, pts.detach().numpy(), pen)
-        m.pop("per_frame", None)
-        return m
+        near = np.nonzero(m.pop("per_frame")["trans_err_cm"] <= LOST_CM)[0]
+        lost = self.T if len(near) and near[-1] == self.T - 1 else (int(near[-1]) + 1 if len(near) else 0)
+        return dict(m, lost_frame=lost, contact_points=float((d < row["d_c"]).sum(1).double().mean()),
+                    grip_n=float(grip.sum(1).median()), weight_n=weight)
 
 
 def correspondences(human_pts: torch.Tensor, robot_pts: torch.Tensor) -> torch.Tensor:
@@ -2832,7 +2869,8 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 _, _, res = prob.losses(human, fk_h, body_h, local_h, q, act, row, "keypoints")
             finish("human", dict(q=q.detach(), act=act.detach(), points=res["pts"].detach(), opt=opt_log,
                                  fit=fit_info["keypoint_err_mean_mm"], S=_S_plain(sim),
-                                 metrics=prob.metrics(human, fk_h, res["q"], res["pts"], res["out"], res["depth"])))
+                                 metrics=prob.metrics(human, fk_h, res["q"], res["pts"], res["out"], res["depth"],
+                                                      row)))
         human_pts = state["stage"]["human"]["points"]
 
         # ---- stage 2: the robot's point set ----
@@ -2859,36 +2897,18 @@ def run_transfer(args: Args, demo: Demo) -> dict:
             finish("robot_points", dict(q=q.detach(), act=act.detach(), opt=opt_log, S=_S_plain(sim),
                                         retarget_keypoint_err_mm=rt_info.get("keypoint_err_mean_mm"),
                                         metrics=prob.metrics(hand, fk, res["q"], res["pts"], res["out"],
-                                                             res["depth"])))
+                                                             res["depth"], row)))
         # ---- stage 3: the articulated hand through the contact curriculum ----
         q = state["stage"]["robot_points"]["q"].clone().requires_grad_(True)
         first = 1 if point_row is not None else 0
         for i in range(first, len(rows)):
             name = f"curriculum_{i + 1:02d}"
-            row = rows[i]
             if name in state["done"]:
                 q = state["stage"][name]["q"].clone().requires_grad_(True)
                 sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in state["stage"][name]["S"].items()})
                 continue
-            sim._guess = None
-            q_fixed = q.detach()
-
-            def s_closure(q_fixed=q_fixed, row=row):
-                loss, terms, _ = prob.losses(hand, fk, body, local, q_fixed, None, row, "keypoints")
-                return loss, terms
-            ident = optimise([dict(params=sim.S_parameters(), lr=args.lr_s)], s_closure, args.s_iters,
-                             args.patience, args.tol, f"stage 3.{i + 1} identify S", writer, f"3_{i + 1:02d}_S")
-
-            def closure(row=row, q=q):
-                loss, terms, _ = prob.losses(hand, fk, body, local, q, None, row, "keypoints")
-                return loss, terms
-            opt_log = optimise([dict(params=[q], lr=args.lr)], closure, args.ctrl_iters, args.patience, args.tol,
-                               f"stage 3.{i + 1} controls", writer, f"3_{i + 1:02d}_ctrl")
-            with torch.no_grad():
-                _, _, res = prob.losses(hand, fk, body, local, q, None, row, "keypoints")
-            finish(name, dict(q=q.detach().clone(), row=row, opt=opt_log, ident=ident, S=_S_plain(sim),
-                              metrics=prob.metrics(hand, fk, res["q"], res["pts"], res["out"], res["depth"]),
-                              object_pos=res["out"]["pos"].detach(), object_quat=res["out"]["quat"].detach()))
+            finish(name, prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3.{i + 1}", writer,
+                                             f"3_{i + 1:02d}"))
     except FloatingPointError as e:
         writer.close()
         print(f"error: {e}; the finished stages are kept in {stages_path}", file=sys.stderr)

@@ -289,3 +289,28 @@ def test_bad_input_exits_2(tmp_path, monkeypatch):
     r = subprocess.run([sys.executable, str(qt.__file__), "--demo", "synthetic:lift:box", "--curriculum", "table9",
                         "--run-name", "bad"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "curriculum" in r.stderr
+
+
+def test_stage_metrics_tell_when_and_why_the_object_is_lost():
+    """lost_frame is the frame from which on the simulated object stays LOST_CM from the demo's; contact_points and
+    grip_n count the hand points within d_c of the simulated object and their normal forces (k_n/P * depth each)."""
+    demo = qt.synthetic_demo("lift", "box")
+    prob = qt.TransferProblem(qt.Args(demo="synthetic:lift:box"), demo)
+    hand = qt.load_hand("shadow")
+    fk = qt.TorchFK(hand)
+    T, f64 = demo.num_frames, torch.float64
+    q = torch.zeros(T, len(hand.joint_names), dtype=f64)
+    row = qt.curriculum_rows("table4")[-1]
+    followed = dict(pos=prob.ref_pos, quat=prob.ref_quat)
+    left = dict(pos=prob.ref_pos[:1].expand(T, 3), quat=prob.ref_quat[:1].expand(T, 4))  # stayed on the table
+    far = torch.ones(T, 10, 3, dtype=f64)
+    m = prob.metrics(hand, fk, q, far, followed, torch.zeros(T, 0), row)
+    assert m["lost_frame"] == T and m["contact_points"] == 0 and m["grip_n"] == 0
+    com = left["pos"][0] + qt.quat_to_mat(left["quat"][0]) @ prob.sim.com_local  # 10 points at the centre of mass
+    m = prob.metrics(hand, fk, q, com.expand(T, 10, 3), left, torch.zeros(T, 0), row)
+    moved_cm = np.linalg.norm(demo.object_pos - demo.object_pos[0], axis=1) * 100
+    stays_away = [t for t in range(T) if (moved_cm[t:] > qt.LOST_CM).all()]
+    assert stays_away and m["lost_frame"] == stays_away[0]
+    depth = -float(prob.sim.sdf_lookup(prob.sim.com_local[None])[0])
+    assert m["contact_points"] == 10 and m["grip_n"] == pytest.approx(row["k_n"] * depth, rel=1e-3)
+    assert m["weight_n"] == pytest.approx(prob.sim.S()["mass"].item() * 9.81)
