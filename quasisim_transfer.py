@@ -2900,6 +2900,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                                                              res["depth"], row)))
         # ---- stage 3: the articulated hand through the contact curriculum ----
         q = state["stage"]["robot_points"]["q"].clone().requires_grad_(True)
+        stopped_at = None
         first = 1 if point_row is not None else 0
         for i in range(first, len(rows)):
             name = f"curriculum_{i + 1:02d}"
@@ -2907,8 +2908,18 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 q = state["stage"][name]["q"].clone().requires_grad_(True)
                 sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in state["stage"][name]["S"].items()})
                 continue
-            finish(name, prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3.{i + 1}", writer,
-                                             f"3_{i + 1:02d}"))
+            try:
+                entry = prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3.{i + 1}", writer,
+                                            f"3_{i + 1:02d}")
+            except FloatingPointError as e:
+                # a stiffer row that diverges even at its best iterate: the curriculum ends at the last stage that
+                # finished (reported), rather than losing the whole transfer
+                stopped_at = name
+                last = state["stage"][state["done"][-1]]
+                sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in last["S"].items()})
+                print(f"warning: {name} diverged ({e}); the transfer ends at {state['done'][-1]}", file=sys.stderr)
+                break
+            finish(name, entry)
     except FloatingPointError as e:
         writer.close()
         print(f"error: {e}; the finished stages are kept in {stages_path}", file=sys.stderr)
@@ -2918,7 +2929,12 @@ def run_transfer(args: Args, demo: Demo) -> dict:
     final = state["done"][-1]
     with torch.no_grad():
         q_final = project_qpos(hand, state["stage"][final]["q"])
-        _, _, res = prob.losses(hand, fk, body, local, q_final, None, rows[-1], "keypoints")
+        try:
+            _, _, res = prob.losses(hand, fk, body, local, q_final, None, state["stage"][final].get("row", rows[-1]),
+                                    "keypoints")
+        except FloatingPointError as e:
+            print(f"error: {e} (the final controls); the finished stages are kept in {stages_path}", file=sys.stderr)
+            sys.exit(1)
     wall = time.time() - t_start
     metrics = {name: state["stage"][name]["metrics"] for name in state["done"]}
     demo_arrays = {k: torch.as_tensor(np.ascontiguousarray(v)) for k, v in dict(
@@ -2931,7 +2947,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 fps=float(demo.fps),
                 robot_qpos=q_final.float(), ctrl=torch.as_tensor(hand_ctrl(hand, q_final)).float(),
                 object_pos=res["out"]["pos"].float(), object_quat=res["out"]["quat"].float(), S=sim.S(),
-                curriculum=rows, curriculum_log=state["log"], metrics=metrics, wall_s=wall,
+                curriculum=rows, curriculum_log=state["log"], stopped_at=stopped_at, metrics=metrics, wall_s=wall,
                 hand_point_body=body, hand_point_local=local.float(),
                 sim=dict(table_z=prob.table_z, substeps=args.substeps, sdf_spacing=args.sdf_spacing,
                          contact_smoothing=args.contact_smoothing))
@@ -2943,7 +2959,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                     robot_frames=dict(points=res["pts"][:, keep].numpy(), object_pos=res["out"]["pos"].numpy(),
                                       object_quat=res["out"]["quat"].numpy()))
     figures = dict(metrics[final], wall_s=wall, stages=metrics, run=run_dir, hand=hand.name,
-                   curriculum=args.curriculum, S=_S_plain(sim))
+                   curriculum=args.curriculum, S=_S_plain(sim), final_stage=final, stopped_at=stopped_at)
     writer.close()
     with open(os.path.join(run_dir, "transfer.json"), "w") as f:
         json.dump(figures, f, sort_keys=True)

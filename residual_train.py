@@ -1315,17 +1315,24 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
 
     def val_loss():
         with torch.no_grad():
-            return float(np.mean([world_model_loss(st, val_states, t, val_len)[0].item() for t in val_starts]))
+            try:
+                return float(np.mean([world_model_loss(st, val_states, t, val_len)[0].item() for t in val_starts]))
+            except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
+                return float("inf")
 
     def snapshot():
         return [p.detach().clone() for p in params]
 
     first = best = val_loss()
-    best_state, best_step, losses = snapshot(), 0, []
+    best_state, best_step, losses, skipped = snapshot(), 0, [], 0
     for k in range(steps):
         i, t0 = train[rng.integers(len(train))]
         n = min(length, len(buf.ctrls[i]) - t0)
-        loss = window_loss(st, buf.states[i], t0, n, reset_every)
+        try:
+            loss = window_loss(st, buf.states[i], t0, n, reset_every)
+        except FloatingPointError:  # a window the current networks blow up: skipped (counted), the fit goes on
+            skipped += 1
+            continue
         if not torch.isfinite(loss):
             raise SimDiverged("world-model loss is not finite")
         opt.zero_grad()
@@ -1342,7 +1349,7 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     with torch.no_grad():
         for p, b in zip(params, best_state, strict=True):
             p.copy_(b)
-    return {"first": first, "last": best, "kept_step": best_step,
+    return {"first": first, "last": best, "kept_step": best_step, "skipped_windows": skipped,
             "train_mean": float(np.mean(losses)) if losses else float("nan")}
 
 
@@ -1389,15 +1396,21 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
         pts = st.fk.transform_points(q, st.point_body, st.point_local)
         if k == 0:  # near the reference object path, with room for the object to stray
             keep = near_points(st, pts.detach(), ref_pos, ref_quat, margin=0.05)
-        out = st.corrected.rollout(pts[:, keep], st.row, ref_pos[0], ref_quat[0], share=pts.shape[1])
-        rot_l, rot_deg = _quat_err(out["quat"], ref_quat)
-        obj = ((out["pos"] - ref_pos).norm(dim=-1) / 0.01) ** 2 + rot_l / np.deg2rad(5.0) ** 2
-        kp = st.fk.site_positions(q, st.hand.keypoint_sites)
-        hand = (((kp - kp0).norm(dim=-1) / 0.01) ** 2).mean(-1)
-        pen = (st.qs.penetration(pts[:, keep], out["pos"], out["quat"]) / 0.001).square().sum(-1) / pts.shape[1]
-        loss = obj.mean() + args.w_hand * hand.mean() + args.w_penetration * pen.mean()
-        if not torch.isfinite(loss):
-            raise SimDiverged("control optimisation loss is not finite")
+        try:
+            out = st.corrected.rollout(pts[:, keep], st.row, ref_pos[0], ref_quat[0], share=pts.shape[1])
+            rot_l, rot_deg = _quat_err(out["quat"], ref_quat)
+            obj = ((out["pos"] - ref_pos).norm(dim=-1) / 0.01) ** 2 + rot_l / np.deg2rad(5.0) ** 2
+            kp = st.fk.site_positions(q, st.hand.keypoint_sites)
+            hand = (((kp - kp0).norm(dim=-1) / 0.01) ** 2).mean(-1)
+            pen = (st.qs.penetration(pts[:, keep], out["pos"], out["quat"]) / 0.001).square().sum(-1) / pts.shape[1]
+            loss = obj.mean() + args.w_hand * hand.mean() + args.w_penetration * pen.mean()
+            if not torch.isfinite(loss):
+                raise FloatingPointError("control optimisation loss is not finite")
+        except FloatingPointError as e:  # the plan stays the best one seen (or unchanged): the loop carries on
+            print(f"warning: control optimisation diverged at step {k} ({e}); kept the best plan", file=sys.stderr)
+            if best is None:
+                return {"first": None, "last": None, "diverged_at": k, "object_pos": ref_pos, "object_quat": ref_quat}
+            break
         losses.append(loss.item())
         if best is None or losses[-1] < best[0]:
             best = (losses[-1], q_plan.detach().clone(), out["pos"].detach(), out["quat"].detach(), rot_deg)
@@ -1456,20 +1469,25 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
     simulator alone (its identified S; and transfer.pt's S0 when given) and with the residual networks, and the
     seed's Fig. 7 shares of the predicted motion that come from the residual (rotation angle, translation, mean
     vertex displacement) relative to the same simulator's analytic part."""
-    rows = []
+    rows, diverged = [], 0
     verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
     S_fit = {k: v.detach().clone() for k, v in st.qs.S().items()}
     with torch.no_grad():
         for s in states:
             for t0 in range(0, len(s) - length, stride):
                 extra = {}
-                if S0 is not None:
-                    st.qs.set_S(S0)
-                    _, t0a, r0a, _ = world_model_loss(st, s, t0, length, use_residual=False)
+                try:
+                    if S0 is not None:
+                        st.qs.set_S(S0)
+                        _, t0a, r0a, _ = world_model_loss(st, s, t0, length, use_residual=False)
+                        extra = dict(trans_analytic_S0_cm=float(t0a[-1]), rot_analytic_S0_deg=float(r0a[-1]))
                     st.qs.set_S(S_fit)
-                    extra = dict(trans_analytic_S0_cm=float(t0a[-1]), rot_analytic_S0_deg=float(r0a[-1]))
-                _, ta, ra, oa = world_model_loss(st, s, t0, length, use_residual=False)
-                _, tr, rr, orr = world_model_loss(st, s, t0, length, use_residual=True)
+                    _, ta, ra, oa = world_model_loss(st, s, t0, length, use_residual=False)
+                    _, tr, rr, orr = world_model_loss(st, s, t0, length, use_residual=True)
+                except FloatingPointError:  # counted and reported, not averaged in
+                    st.qs.set_S(S_fit)
+                    diverged += 1
+                    continue
                 R0 = qt.quat_to_mat(orr["quat"][0])
                 Ra, Rt = qt.quat_to_mat(oa["quat"][-1]) @ R0.T, qt.quat_to_mat(orr["quat"][-1]) @ R0.T
                 p0 = orr["pos"][0]
@@ -1499,6 +1517,7 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
             if S0 is not None:
                 a0 = mean[f"{kind}_analytic_S0_{'cm' if kind == 'trans' else 'deg'}"]
                 mean[f"{kind}_error_cut_vs_S0"] = 1 - r / a0 if a0 > 0 else 0.0
+    mean["diverged_windows"] = diverged
     return {"mean": mean, "transitions": rows}
 
 
