@@ -74,12 +74,13 @@ class Args:
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
     w_nominal: float = 0.001
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
-    w_contact: float = 1.0
+    w_contact: float = 0.0
     """weight of the contact term: in frames where a human fingertip touches the object (within contact_dist of its
     surface in the demo), the matching robot fingertip's distance to the object surface ((distance / 1 cm)^2) in
-    the look-ahead: rewards closing a grasp before the object has to move (0 = off). Measured (sampling, Shadow):
-    TACO 20:80 rot / trans 28.9 deg / 10.3 cm at 0.3 -> 25.8 / 9.5 at 1; synthetic lift box 5.4 / 0.85 at 0 -> 5.0 /
-    0.69 at 1"""
+    the look-ahead: rewards closing a grasp before the object has to move (0 = off). Measured (sampling, Shadow),
+    rot deg / trans cm / MPJPE mm at 0 -> 1: TACO 20:80 33.1 / 12.1 / 22 -> 25.8 / 9.5 / 47; DexMV 50:110 11.4 /
+    19.6 / 20 -> 18.1 / 19.1 / 67 (w_keypoint 0.1); synthetic lift box 5.4 / 0.85 / 16 -> 5.0 / 0.69 / 14: it pulls
+    the hand off the human's pose on the real clips without lifting their objects, so it is off by default"""
     contact_dist: float = 0.015
     """human fingertip-to-surface distance (m) below which the demo counts the fingertip as touching"""
 
