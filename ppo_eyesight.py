@@ -105,7 +105,13 @@ class Args:
     curriculum_alpha: float = 0.1
     """progressive: the ranges reach their maximum after this fraction of the PPO iterations"""
     success_threshold: float = 0.5
-    """success: raise the difficulty when the iteration's success rate exceeds this"""
+    """success: raise the difficulty when the success rate exceeds this"""
+    curriculum_window: int = 64
+    """success: judge, after every iteration, the success rate of the last this many episodes spawned at the current
+    level (the window empties at each raise); 0 = the episodes of that one iteration, the literal 'success rate at
+    epoch k'.
+    One iteration ends only 16-32 episodes, so its rate is noise of +-0.1: measured, the level rose on lucky
+    iterations to 0.8 while the training success rate stayed at 0.25, and then collapsed to 0.13"""
     curriculum_steps: int = 10
     """success: number of increments from the fixed block to the full range (sets delta_s and delta_d)"""
 
@@ -321,7 +327,7 @@ class LiftVec:
         # little work to hand out env by env (rollout's default chunking) without the pool's overhead showing
         self.chunk = max(1, -(-self.n // self.nthread))
         self.datas = [mujoco.MjData(m) for _ in range(self.nthread)]
-        self.hist_n = max([n for name, n in self.tokens if name == "history"], default=1)
+        self.hist_n = max([n for name, n in self.tokens if name == "history"], default=0)
         self.obs_dim = obs_size(self.tokens)
         self.state = np.zeros((self.n, self.nstate))
         self.sens = np.zeros((self.n, self.nsensor))
@@ -331,6 +337,7 @@ class LiftVec:
         self.ep_return = np.zeros(self.n)
         self.env_model: list[mujoco.MjModel] = [m] * self.n
         self.target = np.zeros((self.n, 3))
+        self.ctrl = np.zeros((self.n, self.substeps, self.nu))  # palm rotation entries stay 0
         self.out_state = np.zeros((self.n, self.substeps, self.nstate))
         self.out_sens = np.zeros((self.n, self.substeps, self.nsensor))
 
@@ -389,9 +396,8 @@ class LiftVec:
 
     def step(self, action: np.ndarray):
         self.cmd = self.command(np.asarray(action, dtype=np.float64).reshape(self.n, 12))
-        ctrl = np.zeros((self.n, 1, self.nu))
-        ctrl[:, 0, CONTROLLED] = self.cmd
-        self.pool.rollout(self.env_model, self.datas, self.state, np.repeat(ctrl, self.substeps, axis=1),
+        self.ctrl[:, :, CONTROLLED] = self.cmd[:, None]
+        self.pool.rollout(self.env_model, self.datas, self.state, self.ctrl,
                           control_spec=mujoco.mjtState.mjSTATE_CTRL.value, skip_checks=True, nstep=self.substeps,
                           state=self.out_state, sensordata=self.out_sens, chunk_size=self.chunk)
         self.state[:] = self.out_state[:, -1]
@@ -404,8 +410,9 @@ class LiftVec:
             raise FloatingPointError(f"physics diverged (MuJoCo reset or non-finite state) in environments "
                                      f"{bad.tolist()}")
         q = self.state[:, 1:1 + self.nq]
-        self.hist = np.roll(self.hist, 1, axis=1)
-        self.hist[:, 0] = q[:, CONTROLLED]
+        if self.hist_n:  # kept only when observed: bookkeeping here is a measurable part of a 5-physics-step call
+            self.hist[:, 1:] = self.hist[:, :-1]
+            self.hist[:, 0] = q[:, CONTROLLED]
         self.t += 1
         block = q[:, 15:18]
         dist = np.linalg.norm(block - self.target, axis=1)
@@ -504,13 +511,16 @@ class Curriculum:
     randombox range: spawn offsets up to d, sides from s_min to s_max, where d grows from 0 to box_pos_range and
     [s_min, s_max] widens from the nominal side to box_size_range (the thesis shrinks the block from large; we widen
     around the nominal block, the task that is learnt first). progressive: eq. 4.5, the level is min(1, k/(alpha K));
-    success: eq. 4.7, the level rises by 1/curriculum_steps (delta_s, delta_d) after an iteration whose success
-    rate exceeds the threshold."""
+    success: eq. 4.7, the level rises by 1/curriculum_steps (delta_s, delta_d) when the success rate of the episodes
+    played at the current level (the last `window` of them, or one iteration's if window is 0) exceeds the
+    threshold."""
 
-    def __init__(self, kind: str, env: LiftVec, num_iterations: int, alpha: float, threshold: float, steps: int):
+    def __init__(self, kind: str, env: LiftVec, num_iterations: int, alpha: float, threshold: float, steps: int,
+                 window: int = 0):
         self.kind, self.env, self.K, self.alpha, self.threshold, self.steps = kind, env, num_iterations, alpha, \
             threshold, steps
         self.nominal, self.size_range, self.d_max = env.box_size, env.size_range, env.pos_range_max
+        self.window, self.results = window, []
         self.f = 0.0
         if kind != "none":
             self.set_level(0.0)
@@ -522,12 +532,23 @@ class Curriculum:
         self.env.size_min = self.nominal - (self.nominal - lo) * self.f
         self.env.size_max = self.nominal + (hi - self.nominal) * self.f
 
-    def update(self, k: int, success_rate: float | None) -> None:
-        """Called after PPO iteration k (1-based) with that iteration's success rate."""
+    def update(self, k: int, successes: list[float]) -> bool:
+        """Called after PPO iteration k (1-based) with the successes (0/1) of the episodes that ended in it and were
+        spawned at the current level; True if the level changed (the caller then stops crediting episodes in
+        flight, which were spawned at the old level)."""
+        before = self.f
         if self.kind == "progressive":
             self.set_level(k / (self.alpha * self.K))
-        elif self.kind == "success" and success_rate is not None and success_rate > self.threshold:
-            self.set_level(self.f + 1.0 / self.steps)
+        elif self.kind == "success":
+            self.results = (self.results + successes)[-self.window:] if self.window else successes
+            if len(self.results) >= max(1, self.window) and self.rate() > self.threshold:
+                self.set_level(self.f + 1.0 / self.steps)
+                self.results = []
+        return self.f != before
+
+    def rate(self) -> float | None:
+        """The success rate the success curriculum is judging (None before any episode at this level)."""
+        return float(np.mean(self.results)) if self.results else None
 
     def level(self) -> float:
         """0 = fixed block, 1 = the full randombox range."""
@@ -703,6 +724,8 @@ def train(args: Args) -> dict:
     check_choice(args.curriculum, CURRICULA, "--curriculum")
     if args.curriculum != "none" and not randombox:
         raise InputError(f"--curriculum {args.curriculum} needs randombox in --obs (got {args.obs!r})")
+    if args.curriculum_window < 0:
+        raise InputError(f"--curriculum-window must be >= 0 (got {args.curriculum_window})")
     ckpt = load_checkpoint(args.resume) if args.resume else None
     run_name = args.run_name or f"ppo_eyesight__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = ROOT / "runs" / run_name
@@ -723,7 +746,7 @@ def train(args: Args) -> dict:
     num_iterations = max(1, args.total_timesteps // batch_size)
     env = LiftVec(num_envs=args.num_envs, seed=args.seed, **env_kwargs(args))
     curriculum = Curriculum(args.curriculum, env, num_iterations, args.curriculum_alpha, args.success_threshold,
-                            args.curriculum_steps)
+                            args.curriculum_steps, args.curriculum_window)
     agent = Agent(env.obs_dim, 12, args.hidden, args.init_logstd, args.learn_logstd)
     optimizer = torch.optim.Adam([p for p in agent.parameters() if p.requires_grad], lr=args.learning_rate, eps=1e-5)
     obs_rms, ret_rms = RunningMeanStd((env.obs_dim,)), RunningMeanStd()
@@ -734,6 +757,7 @@ def train(args: Args) -> dict:
         obs_rms.load_state_dict(ckpt["obs_rms"])
         ret_rms.load_state_dict(ckpt["ret_rms"])
         curriculum.set_level(ckpt["curriculum"]["level"])
+        curriculum.results = list(ckpt["curriculum"].get("results", []))  # older agent.pt: empty window
         start_iter, global_step = ckpt["iteration"] + 1, ckpt["global_step"]
     writer = SummaryWriter(str(run_dir))
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in
@@ -751,13 +775,14 @@ def train(args: Args) -> dict:
         save_checkpoint(run_dir / "agent.pt", args=asdict(args), agent=agent.state_dict(),
                         optimizer=optimizer.state_dict(), obs_rms=obs_rms.state_dict(), ret_rms=ret_rms.state_dict(),
                         obs_dim=env.obs_dim, iteration=iteration, global_step=global_step,
-                        curriculum=curriculum.state())
+                        curriculum=dict(curriculum.state(), results=curriculum.results))
 
     raw_obs = env.reset(seed=args.seed)
     obs_rms.update(raw_obs)
     next_obs = torch.as_tensor(normalize_obs(raw_obs, obs_rms))
     next_done = torch.zeros(args.num_envs)
     recent_success: list[float] = []
+    at_level = np.ones(args.num_envs, dtype=bool)  # whose running episode was spawned at the curriculum's level
     recent_return: list[float] = []
     t_start, steps_at_start = time.time(), global_step
     iteration = start_iter - 1
@@ -766,6 +791,7 @@ def train(args: Args) -> dict:
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / num_iterations) * args.learning_rate
         it_success: list[float] = []
+        level_success: list[float] = []
         terms_sum: dict[str, float] = {}
         for step in range(args.num_steps):
             global_step += args.num_envs
@@ -789,6 +815,9 @@ def train(args: Args) -> dict:
             for i in np.flatnonzero(done):
                 it_success.append(float(info["success"][i]))
                 recent_return.append(float(info["episode_return"][i]))
+                if at_level[i]:
+                    level_success.append(float(info["success"][i]))
+            at_level |= done
         recent_success = (recent_success + it_success)[-100:]
         recent_return = recent_return[-100:]
 
@@ -841,7 +870,8 @@ def train(args: Args) -> dict:
             raise FloatingPointError(f"policy parameters became non-finite at iteration {iteration}")
 
         it_rate = float(np.mean(it_success)) if it_success else None
-        curriculum.update(iteration, it_rate)
+        if curriculum.update(iteration, level_success):
+            at_level[:] = False
         sps = (global_step - steps_at_start) / (time.time() - t_start)
         y_pred, y_true = b_val.numpy(), b_ret.numpy()
         var_y = np.var(y_true)
@@ -855,6 +885,8 @@ def train(args: Args) -> dict:
         for k, v in terms_sum.items():
             writer.add_scalar(f"reward/{k}", v, global_step)
         writer.add_scalar("curriculum/level", curriculum.level(), global_step)
+        if curriculum.rate() is not None:
+            writer.add_scalar("curriculum/success_rate", curriculum.rate(), global_step)
         writer.add_scalar("curriculum/pos_range", env.pos_range, global_step)
         writer.add_scalar("curriculum/size_min", env.size_min, global_step)
         writer.add_scalar("curriculum/size_max", env.size_max, global_step)

@@ -75,6 +75,17 @@ def test_check_env_each_controller(controller):
     env.close()
 
 
+def test_reward_is_the_weighted_sum_of_its_terms():
+    w = dict(w_target=0.7, w_lifted=0.2, w_contact=0.3, w_grasp=0.4, w_success=2.5)
+    env = pe.LiftVec(num_envs=2, nthread=1, target_sigma=0.05, **w)
+    env.reset(seed=0)
+    _, r, _, _, info, _ = env.step(np.zeros((2, 12)))
+    d = info["distance"]
+    np.testing.assert_allclose(info["r_target"], np.exp(-(d / 0.05) ** 2))
+    np.testing.assert_allclose(r, sum(v * info["r" + k[1:]] for k, v in w.items()))
+    env.close()
+
+
 @pytest.mark.parametrize("spec,size", [("joint", 12), ("force", 3), ("torque", 15), ("box", 7), ("control", 12),
                                        ("history1", 12), ("history4", 48), ("joint+box+randombox", 19),
                                        ("joint+control+box+force", 34), ("history3+box", 43)])
@@ -176,19 +187,26 @@ def test_curricula():
     env = pe.LiftVec(num_envs=2, obs="joint+randombox", nthread=1)
     prog = pe.Curriculum("progressive", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
     assert (env.pos_range, env.size_min, env.size_max) == (0.0, 0.04, 0.04)  # level 0: the fixed block
-    prog.update(5, None)  # eq. 4.5: min(1, 5 / (0.1 * 100)) = 0.5
+    prog.update(5, [])  # eq. 4.5: min(1, 5 / (0.1 * 100)) = 0.5
     assert env.pos_range == pytest.approx(0.0075)
     assert (env.size_min, env.size_max) == (pytest.approx(0.036), pytest.approx(0.044))
-    prog.update(50, None)
+    prog.update(50, [])
     assert env.pos_range == pytest.approx(0.015) and (env.size_min, env.size_max) == (0.032, 0.048)
-    succ = pe.Curriculum("success", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)
-    succ.update(1, 0.5)  # not above the threshold
+    succ = pe.Curriculum("success", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10)  # window 0
+    assert not succ.update(1, [1.0, 0.0])  # this iteration's rate 0.5: not above the threshold
     assert succ.level() == 0.0 and env.pos_range == 0.0
-    succ.update(2, 0.51)
+    assert succ.update(2, [1.0] * 51 + [0.0] * 49)
     assert succ.level() == pytest.approx(0.1) and env.pos_range == pytest.approx(0.0015)
     for k in range(12):
-        succ.update(k + 3, 0.9)
+        succ.update(k + 3, [1.0])
     assert succ.level() == 1.0 and (env.size_min, env.size_max) == (0.032, 0.048)
+    win = pe.Curriculum("success", env, num_iterations=100, alpha=0.1, threshold=0.5, steps=10, window=4)
+    assert not win.update(1, [1.0, 1.0, 1.0]) and win.level() == 0.0  # 3 episodes: the window is not full yet
+    assert not win.update(2, []) and win.rate() == 1.0
+    assert win.update(3, [0.0]) and win.level() == pytest.approx(0.1)  # 3 of the last 4
+    assert win.rate() is None  # the window restarts at the new level
+    assert not win.update(4, [1.0, 0.0, 0.0, 1.0, 1.0, 0.0])  # the last 4: 0.5, not above
+    assert win.rate() == 0.5 and len(win.results) == 4
     env.reset(seed=0)
     env.close()
 
@@ -210,6 +228,8 @@ def test_bad_input_exits_2_naming_valid_choices(argv, needle, valid):
 @pytest.mark.parametrize("kwargs,needle", [(dict(curriculum="success"), "randombox"),
                                            (dict(curriculum="steep", obs="joint+randombox"), "none, progressive"),
                                            (dict(preset="slow"), "thesis, fast"),
+                                           (dict(curriculum="success", obs="joint+randombox", curriculum_window=-1),
+                                            "--curriculum-window"),
                                            (dict(eval_checkpoint="no/such/agent.pt"), "no/such/agent.pt")])
 def test_bad_input_in_process_exits_2(kwargs, needle, capsys):
     with pytest.raises(SystemExit) as e:
@@ -284,4 +304,18 @@ def test_resume_continues_the_run():
     assert second["iteration"] == 4 and second["global_step"] == 1024 and res["env_steps"] == 1024
     assert second["obs_rms"]["count"] > first["obs_rms"]["count"]
     assert not torch.equal(first["agent"]["actor_mean.0.weight"], second["agent"]["actor_mean.0.weight"])
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+
+
+def test_success_curriculum_credits_only_episodes_spawned_at_the_level():
+    """Threshold -1 raises the level whenever the window (1 episode) is full. Iterations of 50 steps end one
+    episode per env each: the episodes ending right after a raise were spawned before it, so only every other
+    iteration may raise: 6 iterations -> 3 raises, not 6."""
+    name = "pytest_ppo_curriculum"
+    shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+    res = pe.train(pe.Args(obs="joint+box+randombox", curriculum="success", success_threshold=-1.0,
+                           curriculum_window=1, curriculum_steps=10, num_envs=4, num_steps=50,
+                           total_timesteps=4 * 50 * 6, hidden=32, update_epochs=1, eval_episodes=2, nthread=1,
+                           run_name=name))
+    assert res["curriculum"]["level"] == pytest.approx(0.3)
     shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
