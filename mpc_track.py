@@ -25,7 +25,6 @@ import mujoco.rollout
 import numpy as np
 import torch
 import tyro
-from scipy import ndimage
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -180,27 +179,22 @@ class Reference:
     keypoints: np.ndarray  # (T, K, 3) human keypoints matched to the robot's keypoint sites
     tips: np.ndarray  # (F,) which keypoint sites are fingertips
     touch: np.ndarray  # (T, F) the matching human fingertip touches the object in the demo
-    sdf: dict  # the object's signed distance grid (quasisim_transfer.build_object_sdf)
+    sdf: dict  # the object's signed distance grid (quasisim_transfer.sdf_grid)
 
     @classmethod
     def from_demo(cls, demo: Demo, hand, contact_dist: float) -> Reference:
         kp = np.asarray(demo.hand_keypoints, np.float64)[:, np.asarray(hand.human_keypoint_index)]
         pos, quat = np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64)
         tips = np.array([i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")])
-        sdf = qt.build_object_sdf(demo.object_vertices, demo.object_faces)
+        sdf = qt.sdf_grid(qt.build_object_sdf(demo.object_vertices, demo.object_faces))
         touch = surface_distance(sdf, kp[:, tips], pos, quat) < contact_dist
         return cls(pos, quat, kp, tips, touch, sdf)
 
 
-def surface_distance(sdf: dict, points: np.ndarray, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.ndarray:
-    """Signed distance (m) of world points (..., P, 3) to the object at poses (..., 3), (..., 4): trilinear in the
-    grid, plus the distance to the grid's box beyond it."""
+def surface_distance(grid: dict, points: np.ndarray, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of world points (..., P, 3) to the object at poses (..., 3), (..., 4)."""
     local = np.einsum("...pi,...ij->...pj", points - obj_pos[..., None, :], qt.quat_to_mat_np(obj_quat))
-    u = (local - sdf["origin"]) / sdf["spacing"]
-    hi = np.array(sdf["values"].shape) - 1
-    uc = np.clip(u, 0, hi)
-    d = ndimage.map_coordinates(sdf["values"], uc.reshape(-1, 3).T, order=1, mode="nearest").reshape(u.shape[:-1])
-    return d + np.linalg.norm(u - uc, axis=-1) * sdf["spacing"]
+    return qt.sdf_distance(grid, local)
 
 
 def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoints, args: Args) -> np.ndarray:
@@ -210,7 +204,10 @@ def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoin
     kp_cm = 100.0 * np.linalg.norm(keypoints - ref.keypoints[frames], axis=-1).mean(-1)
     per_frame = args.w_object * ((trans_cm / 2.0) ** 2 + (rot_deg / 10.0) ** 2) + args.w_keypoint * (kp_cm / 3.0) ** 2
     if args.w_contact > 0 and len(ref.tips):
-        gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, keypoints[..., ref.tips, :], obj_pos, obj_quat), 0.0)
+        # a diverged sample (non-finite) is priced out by the caller; here it only must not stop the lookup
+        tips, pos, quat = (np.nan_to_num(x) for x in (keypoints[..., ref.tips, :], obj_pos, obj_quat))
+        quat = np.where(np.linalg.norm(quat, axis=-1, keepdims=True) > 0, quat, np.array([1.0, 0, 0, 0]))
+        gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, tips, pos, quat), 0.0)
         per_frame = per_frame + args.w_contact * (ref.touch[frames] * gap_cm**2).sum(-1)
     return per_frame.sum(-1)
 

@@ -2109,6 +2109,22 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def sdf_grid(sdf: dict) -> dict:
+    """The lookup form of a build_object_sdf grid: (distance, gradient) per voxel as one (V, 4) table, strides and
+    the 8 corner offsets of a cell, for _sdf_eval."""
+    vals = np.concatenate([sdf["values"][..., None], sdf["grad"]], -1).astype(np.float64)
+    shape = np.array(vals.shape[:3])
+    strides = np.array([shape[1] * shape[2], shape[2], 1])
+    return dict(table=vals.reshape(-1, 4), origin=np.asarray(sdf["origin"], np.float64)[:, None],
+                spacing=sdf["spacing"], hi=(shape - 1.0)[:, None], strides=strides.astype(np.float64),
+                corners=(_CORNER_BITS @ strides)[:, None])
+
+
+def sdf_distance(grid: dict, points: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of points (..., 3) in the mesh frame: the quasi simulator's own trilinear lookup."""
+    return _sdf_eval(grid, points.reshape(-1, 3).T)[0].reshape(points.shape[:-1])
+
+
 def _sdf_eval(grid: dict, p: np.ndarray) -> tuple:
     """Trilinear (distance, gradient) of an SDF grid at points p (3, N); beyond the grid the distance to the grid box
     is added. Returns distance (N,), unit normal (3, N) and what _sdf_vjp needs."""
@@ -2370,16 +2386,11 @@ class QuasiSim(torch.nn.Module):
         self.table_row = table_row or TABLE_ROW
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
-        vals = np.concatenate([self.sdf["values"][..., None], self.sdf["grad"]], -1)
-        shape = np.array(vals.shape[:3])
-        strides = np.array([shape[1] * shape[2], shape[2], 1])
-        self.register_buffer("sdf_table", torch.tensor(vals.reshape(-1, 4), dtype=f64))
+        self._grid = sdf_grid(self.sdf)
+        self.register_buffer("sdf_table", torch.from_numpy(self._grid["table"]))
         self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=f64))
-        self.register_buffer("sdf_hi", torch.tensor(shape - 1, dtype=f64))
-        self.register_buffer("sdf_strides", torch.tensor(strides))
-        self._grid = dict(table=self.sdf_table.numpy(), origin=self.sdf["origin"][:, None], spacing=self.sdf["spacing"],
-                          hi=(shape - 1.0)[:, None], strides=strides.astype(np.float64),
-                          corners=(_CORNER_BITS @ strides)[:, None])
+        self.register_buffer("sdf_hi", torch.tensor(self._grid["hi"][:, 0], dtype=f64))
+        self.register_buffer("sdf_strides", torch.tensor(self._grid["strides"].astype(np.int64)))
         self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=f64))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
