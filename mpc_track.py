@@ -204,9 +204,8 @@ def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoin
     kp_cm = 100.0 * np.linalg.norm(keypoints - ref.keypoints[frames], axis=-1).mean(-1)
     per_frame = args.w_object * ((trans_cm / 2.0) ** 2 + (rot_deg / 10.0) ** 2) + args.w_keypoint * (kp_cm / 3.0) ** 2
     if args.w_contact > 0 and len(ref.tips):
-        # a diverged sample (non-finite) is priced out by the caller; here it only must not stop the lookup
-        tips, pos, quat = (np.nan_to_num(x) for x in (keypoints[..., ref.tips, :], obj_pos, obj_quat))
-        quat = np.where(np.linalg.norm(quat, axis=-1, keepdims=True) > 0, quat, np.array([1.0, 0, 0, 0]))
+        # a diverged (non-finite) sample is priced out by the caller; here it only must not stop the lookup
+        tips, pos, quat = (np.nan_to_num(x, nan=1.0) for x in (keypoints[..., ref.tips, :], obj_pos, obj_quat))
         gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, tips, pos, quat), 0.0)
         per_frame = per_frame + args.w_contact * (ref.touch[frames] * gap_cm**2).sum(-1)
     return per_frame.sum(-1)

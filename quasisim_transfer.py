@@ -2030,7 +2030,7 @@ _Q2R = _quat_to_mat_matrix()
 _SDF_CACHE: dict[str, dict] = {}
 
 
-def _winding_numbers(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+def winding_numbers(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Generalized winding number (Jacobson et al. 2013) of a triangle soup at each point: ~1 inside, ~0 outside,
     robust to holes and non-manifold scans (Van Oosterom-Strackee solid angles, chunked)."""
     tri_t = torch.from_numpy(tri)
@@ -2081,8 +2081,8 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
     for region in range(1, n_regions + 1):
         idx = np.flatnonzero(labels == region)
         probe = rng.choice(idx, min(len(idx), 1024), replace=False)
-        vote = (_winding_numbers(grid[probe], tri) > 0.5).mean()
-        inside[idx] = _winding_numbers(grid[idx], tri) > 0.5 if 0 < vote < 1 else vote > 0.5
+        vote = (winding_numbers(grid[probe], tri) > 0.5).mean()
+        inside[idx] = winding_numbers(grid[idx], tri) > 0.5 if 0 < vote < 1 else vote > 0.5
     values = np.where(inside, -dist, dist).reshape(shape)
     sdf = dict(values=values.astype(np.float32), grad=np.stack(np.gradient(values, spacing), -1).astype(np.float32),
                origin=lo, spacing=float(spacing), build_s=time.perf_counter() - t0)

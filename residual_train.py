@@ -22,7 +22,7 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   The mustard bottle: share 0.87 -> hull (CoACD: 2 parts, 657 vs 699 cm^3, same replay errors). The TACO clip's
   object is an open storage bin held by its wall, fingers inside: share 0.13, its hull (1,576 cm^3) fills the
   cavity the fingers are in and pushes the bin away at frame 0; CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s
-  once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.4 cm).
+  once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.1 cm).
 - Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
   (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training window
   with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The quasi
@@ -200,7 +200,7 @@ def convex_share(mesh: trimesh.Trimesh, n: int = 1500, seed: int = 0) -> float:
     pts = hull.bounds[0] + rng.random((n, 3)) * hull.extents
     offset = (hull.face_normals * hull.triangles[:, 0]).sum(-1)
     pts = pts[(pts @ hull.face_normals.T <= offset).all(1)]  # inside every face plane of the convex hull
-    return float((qt._winding_numbers(np.ascontiguousarray(pts, np.float64),
+    return float((qt.winding_numbers(np.ascontiguousarray(pts, np.float64),
                                       np.ascontiguousarray(mesh.vertices[mesh.faces], np.float64)) > 0.5).mean())
 
 
@@ -1622,7 +1622,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     log(json.dumps({"kept_plan_of_iteration": best["iteration"], "target_score": best["score"]}))
     return dict(ctrl=best["ctrl"], q_plan=best["q"].numpy(), object_plan=dict(pos=best["pos"], quat=best["quat"]),
                 timing=dict(timing, **cpu), history=history, buffer=buf, sampled_ctrl=sampled,
-                kept_iteration=best["iteration"])
+                kept_iteration=best["iteration"], kept_score=best["score"])
 
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
@@ -1754,6 +1754,7 @@ def main(args: Args) -> dict:
                        world_model_refined=wm_refined["mean"]))
     qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))
     result = dict(after, before=before, world_model=wm["mean"], world_model_refined=wm_refined["mean"],
+                  kept_plan=dict(iteration=res["kept_iteration"], target_score=res["kept_score"]),
                   timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s, stage3_cpu_s=stage3_cpu_s),
                   wall_s=time.perf_counter() - t_start, run=out_dir)
     writer.close()
