@@ -37,7 +37,14 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   that gain does not appear yet (quickstart: errors +122 % / +73 %, worse). Residual wrench bounded at RESIDUAL_LIMIT
   m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
-  q_{t+1} in the target simulator), since the target simulator gives no gradients.
+  q_{t+1} in the target simulator), since the target simulator gives no gradients. On top of it a fixed grip
+  (--grip, CorrectedSim.grip): the quasi simulator's contact acts from d_c before the surface, the target's only at
+  it, so a kinematically planned grasp barely touches there, and the Shadow fingers' PD servos are weak (kp 1 N m /
+  rad). Fingertips planned near the object get PD targets inside it that press with grip x m g each once the object
+  stops them (K^-1 J^T f). TACO 20:80, Shadow, same transfer.pt, then sampling MPC: grip 0 -> 1: 11.1 -> 8.4 deg,
+  1.44 -> 1.48 cm, MPJPE 26.4 -> 29.7 mm, S3 -> S2 + S3. DexMV 50:110 stays unlifted either way: the recorded
+  grasp puts the thumb on top of the lying bottle (outward normal +z, 15-21 mm off) and the fingers under it
+  (normal -z, up to 13 mm inside), i.e. inside the table it rests on.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """
@@ -138,6 +145,11 @@ class Args:
     """weight of staying near the transferred hand keypoints (per cm^2) against object tracking (per cm^2, 5 deg)"""
     w_penetration: float = 0.01
     """weight of hand-object penetration (per mm^2) in control optimisation"""
+    grip: float = 1.0
+    """grip of the control transformation: every planned fingertip near the object (GRIP_RADIUS) gets finger PD
+    targets that press it into the surface with this many times the object's weight (S.mass g) once the object
+    stops it; 0 = the planned joint angles only (the quasi simulator's contact starts d_c before the surface, the
+    target's at it, so a kinematic plan barely touches there). See the module notes for the measurement"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
     eval_rollouts: int = 3
@@ -1115,6 +1127,10 @@ def soft_limit(x: torch.Tensor, limit: float) -> torch.Tensor:
     return x * (limit * torch.tanh(n / limit) / n)
 
 
+GRIP_RADIUS = (0.01, 0.025)  # m: a planned fingertip this near the object's surface grips fully / not at all
+ROOT_DOF = 6  # the virtual root joints lead every hand's qpos
+
+
 class CorrectedSim(torch.nn.Module):
     """QuasiSim + residual physics (+ the control transformation for the target simulator's PD targets).
     rollout() has QuasiSim.rollout's signature; the residual wrench is recomputed from the state at each frame."""
@@ -1132,13 +1148,33 @@ class CorrectedSim(torch.nn.Module):
     def pd_targets(self, q_plan: torch.Tensor, obj_pos: torch.Tensor, obj_quat: torch.Tensor) -> torch.Tensor:
         """Target-simulator PD targets (T, nu) for a planned hand trajectory (T, nq) along a planned object
         trajectory (T, 3), (T, 4), in replay's convention: ctrl[0] = start targets, ctrl[t+1] = the control
-        transformation of (q_t, q_{t+1})."""
+        transformation of (q_t, q_{t+1}) plus the grip at q_{t+1}."""
         sub = self.ct_subset
         pts = self.fk.transform_points(q_plan[:-1], self.point_body[sub], self.point_local[sub])
         obj = object_points_world(self.qs, obj_pos[:-1], obj_quat[:-1])
         pose = torch.cat([obj_pos[:-1], obj_quat[:-1]], -1)
         step = self.control(q_plan[:-1], q_plan[1:], pts, obj, pose)
-        return torch.cat([q_plan[:1, self.control.actuated], step])
+        return torch.cat([q_plan[:1, self.control.actuated], step]) + self.grip(q_plan, obj_pos, obj_quat)
+
+    def grip(self, q: torch.Tensor, obj_pos: torch.Tensor, obj_quat: torch.Tensor) -> torch.Tensor:
+        """PD-target offsets (T, nu) that press each fingertip near the object (weight 1 within GRIP_RADIUS[0] of
+        the surface, fading to 0 at GRIP_RADIUS[1]) into it with grip_n newtons once the object stops the finger:
+        the finger joints' share of the fingertip force, K^-1 J^T (-n grip_n). The root keeps its plan (it carries
+        the object like an arm). A constant of the plan: no gradient flows through it."""
+        ct = self.control
+        out = torch.zeros(len(q), len(ct.actuated), dtype=q.dtype)
+        if float(ct.grip_n) == 0.0:
+            return out
+        tips = [s for s in self.fk.site_names if s.startswith("kp_tip")]
+        with torch.no_grad():
+            x, jac = self.fk.site_jacobian(q.detach(), tips)  # (T, K, 3), (T, K, 3, nq)
+            d, n = self.qs.sdf_lookup(self.qs.object_frame(x, obj_pos, obj_quat).reshape(-1, 3))
+            n = (n.reshape(x.shape) @ qt.quat_to_mat(obj_quat).transpose(-1, -2)).to(q.dtype)
+            lo, hi = GRIP_RADIUS
+            w = torch.clamp((hi - d.reshape(x.shape[:2])) / (hi - lo), 0.0, 1.0).to(q.dtype)
+            force = -n * (w * w * (3 - 2 * w) * ct.grip_n)[..., None]
+            tau = torch.einsum("tkcj,tkc->tj", jac, force)[:, ct.actuated]
+            return torch.where(ct.actuated >= ROOT_DOF, tau / ct.ctrl_gain, out)
 
     def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
                 use_residual: bool = True, share: int | None = None) -> dict:
@@ -1179,7 +1215,8 @@ class ControlTransform(torch.nn.Module):
     the wrist) and the joint controls (q_t, q_{t+1}, their difference) with the object's pose. It learns what the
     target's PD servos lose: gravity sag, lag, and the push-back of contact."""
 
-    def __init__(self, cfg: ControlConfig, nq: int, actuated: np.ndarray, ctrl_scale: np.ndarray):
+    def __init__(self, cfg: ControlConfig, nq: int, actuated: np.ndarray, ctrl_scale: np.ndarray,
+                 ctrl_gain: np.ndarray, grip_n: float = 0.0):
         super().__init__()
         self.cfg = cfg
         ph = cfg.point_hidden
@@ -1188,6 +1225,8 @@ class ControlTransform(torch.nn.Module):
         self.head = _mlp([cfg.fuse + 3 * nq + 7, *cfg.head_hidden, len(actuated)], last_zero=True)
         self.register_buffer("actuated", torch.as_tensor(actuated, dtype=torch.long))
         self.register_buffer("ctrl_scale", torch.as_tensor(ctrl_scale, dtype=torch.float64))
+        self.register_buffer("ctrl_gain", torch.as_tensor(ctrl_gain, dtype=torch.float64))  # PD stiffness kp
+        self.register_buffer("grip_n", torch.as_tensor(float(grip_n), dtype=torch.float64))  # per fingertip [N]
 
     def forward(self, q_t, q_next, hand_pts, obj_pts, obj_pose):
         dt = q_t.dtype
@@ -1198,6 +1237,11 @@ class ControlTransform(torch.nn.Module):
         inp = torch.cat([g, q_t, q_next, 10.0 * (q_next - q_t), obj_pose[..., :3] - q_t[..., :3], obj_pose[..., 3:]],
                         -1)
         return q_next[..., self.actuated] + self.head.to(dt)(inp) * self.ctrl_scale.to(dt)
+
+
+def ctrl_gain_of(model: mujoco.MjModel) -> np.ndarray:
+    """Per-actuator PD stiffness kp (force per unit of target error) of the target scene's position actuators."""
+    return model.actuator_gainprm[:, 0].copy()
 
 
 def ctrl_scale_of(model: mujoco.MjModel) -> np.ndarray:
@@ -1372,7 +1416,9 @@ def fit_control(st: Stage3, buf: ReplayBuffer, opt, steps: int, batch: int, rng,
     losses = []
     for k in range(steps):
         idx = torch.as_tensor(rng.integers(len(U), size=min(batch, len(U))))
-        pred = ct(q_t[idx], q_n[idx], pts[idx], obj[idx], pose[idx])
+        # the grip is a fixed part of the transformation: the network learns what is left
+        grip = st.corrected.grip(q_n[idx], pose[idx, :3], pose[idx, 3:])
+        pred = ct(q_t[idx], q_n[idx], pts[idx], obj[idx], pose[idx]) + grip
         loss = (((pred - U[idx]) / ct.ctrl_scale) ** 2).mean()
         opt.zero_grad()
         loss.backward()
@@ -1440,7 +1486,9 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
     actuated = qt.hand_actuated_joints(hand)
-    control = ControlTransform(args.control, sim.nq_hand, actuated, ctrl_scale_of(sim.model)).double()
+    grip_n = args.grip * float(qs.S()["mass"].detach()) * 9.81
+    control = ControlTransform(args.control, sim.nq_hand, actuated, ctrl_scale_of(sim.model), ctrl_gain_of(sim.model),
+                               grip_n).double()
     corrected = CorrectedSim(qs, residual, control, row)
     body = torch.as_tensor(transfer["hand_point_body"], dtype=torch.long)
     local = torch.as_tensor(transfer["hand_point_local"], dtype=torch.float64)
@@ -1627,6 +1675,8 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
 
+RESIDUAL_VERSION = 2  # 2: the control transformation holds the PD gains and the grip
+
 
 def load_transfer(path: str) -> dict:
     if not os.path.isfile(path):
@@ -1665,6 +1715,9 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
     ck = torch.load(residual_path, weights_only=True)
     if ck.get("kind") != "residual":
         raise qt.InputError(f"{residual_path} is not a residual.pt")
+    if ck.get("version") != RESIDUAL_VERSION:
+        raise qt.InputError(f"{residual_path}: residual.pt version {ck.get('version')}, this code reads "
+                            f"{RESIDUAL_VERSION}: rerun residual_train.py")
     qc = ck["quasi"]
     qs = qt.QuasiSim(qc["vertices"].numpy(), qc["faces"].numpy(), qc["fps"], substeps=qc["substeps"],
                      table_z=qc["table_z"], table_row=qc["row"], sdf_spacing=qc["sdf_spacing"])
@@ -1674,7 +1727,7 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
     residual.load_state_dict(net["state_dict"])
     ctc = ck["control_transform"]
     control = ControlTransform(ControlConfig(**ctc["config"]), ctc["nq"], ctc["actuated"].numpy(),
-                               ctc["ctrl_scale"].numpy()).double()
+                               ctc["ctrl_scale"].numpy(), ctc["ctrl_gain"].numpy(), float(ctc["grip_n"])).double()
     control.load_state_dict(ctc["state_dict"])
     cs = CorrectedSim(qs, residual, control, qc["row"])
     h = ck["hand"]
@@ -1693,6 +1746,8 @@ def main(args: Args) -> dict:
     if args.grad_norm not in GRAD_NORMS or args.reset_every < 0 or args.iterations < 1:
         raise qt.InputError(f"--grad-norm must be one of {GRAD_NORMS} (got {args.grad_norm!r}), --reset-every >= 0 "
                             f"(got {args.reset_every}), --iterations >= 1 (got {args.iterations})")
+    if not args.grip >= 0:
+        raise qt.InputError(f"--grip must be >= 0 (times the object's weight), got {args.grip}")
     transfer = load_transfer(args.transfer)
     demo = demo_of(transfer, args.transfer)
     if not demo.has_object:
@@ -1737,12 +1792,14 @@ def main(args: Args) -> dict:
             writer.add_scalar(f"replay_before/{k}", before[k], 0)
     S = {k: v.detach().clone() for k, v in st.qs.S().items()}
     table_z = st.qs.table_z
-    ck = dict(kind="residual", version=1, args=asdict(args), transfer=args.transfer, sim=args.sim,
+    ck = dict(kind="residual", version=RESIDUAL_VERSION, args=asdict(args), transfer=args.transfer, sim=args.sim,
               networks=dict(state_dict=st.corrected.residual.state_dict(), config=asdict(st.corrected.residual.cfg),
                             force_scale=st.corrected.residual.force_scale),
               control_transform=dict(state_dict=st.corrected.control.state_dict(), config=asdict(args.control),
                                      nq=sim.nq_hand, actuated=torch.as_tensor(qt.hand_actuated_joints(hand)),
-                                     ctrl_scale=torch.as_tensor(ctrl_scale_of(sim.model))),
+                                     ctrl_scale=torch.as_tensor(ctrl_scale_of(sim.model)),
+                                     ctrl_gain=torch.as_tensor(ctrl_gain_of(sim.model)),
+                                     grip_n=float(st.corrected.control.grip_n)),
               ctrl=torch.as_tensor(res["ctrl"]), q_plan=torch.as_tensor(res["q_plan"]), S=S,
               object_plan={k: torch.as_tensor(v) for k, v in res["object_plan"].items()},
               hand=dict(name=hand.name, params=hand.params, point_body=st.point_body, point_local=st.point_local,

@@ -366,7 +366,7 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
                    fit_steps=2, ct_steps=2, ctrl_steps=1, eval_rollouts=1, eval_length=5)
     out = rt.main(args)
     ck = torch.load(tmp_path / "runs" / "r" / "residual.pt", weights_only=True)
-    assert ck["kind"] == "residual" and ck["version"] == 1 and ck["sim"] == "mujoco"
+    assert ck["kind"] == "residual" and ck["version"] == rt.RESIDUAL_VERSION and ck["sim"] == "mujoco"
     assert ck["ctrl"].shape == (12, 15) and torch.isfinite(ck["ctrl"]).all()
     for k in ("networks", "control_transform", "S", "log", "args", "transfer"):
         assert k in ck
@@ -425,3 +425,29 @@ def test_tracking_score_is_zero_on_the_demo_and_counts_success_level_units(demo)
     assert rt.tracking_score(st, states) == pytest.approx(0.0, abs=1e-6)
     states[:, 2] += 0.02
     assert rt.tracking_score(st, states) == pytest.approx(1.0, rel=1e-6)
+
+
+def test_grip_presses_near_fingertips_into_the_object(hand):
+    """The control transformation's grip: finger PD targets move so that near fingertips press into the object
+    (a small step along the offsets shortens their signed distance), far ones and the root stay; grip 0 = none."""
+    tr, st, _ = push_stage3(hand, grip=1.0)
+    q = tr["robot_qpos"][-1:].to(torch.float64)  # the fingertips at the box's face
+    pos, quat = tr["demo"]["object_pos"][-1:].double(), tr["demo"]["object_quat"][-1:].double()
+    off = st.corrected.grip(q, pos, quat)[0]
+    actuated = torch.as_tensor(rt.qt.hand_actuated_joints(hand))
+    assert torch.all(off[actuated < rt.ROOT_DOF] == 0) and off.abs().max() > 1e-3
+    tips = [s for s in st.fk.site_names if s.startswith("kp_tip")]
+
+    def tip_distance(qq):
+        x = st.fk.site_positions(qq, tips)
+        return st.qs.sdf_lookup(st.qs.object_frame(x, pos, quat).reshape(-1, 3))[0]
+    step = q.clone()
+    step[0, actuated] += 0.1 * off
+    d0, d1 = tip_distance(q), tip_distance(step)
+    near = d0 < rt.GRIP_RADIUS[0]
+    assert near.any() and torch.all(d1[near] < d0[near])
+    far = q.clone()
+    far[0, 0] -= 0.1  # the hand 10 cm back: no fingertip within GRIP_RADIUS
+    assert torch.all(st.corrected.grip(far, pos, quat) == 0)
+    _, st0, _ = push_stage3(hand, grip=0.0)
+    assert torch.all(st0.corrected.grip(q, pos, quat) == 0)
