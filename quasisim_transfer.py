@@ -2125,6 +2125,41 @@ def sdf_distance(grid: dict, points: np.ndarray) -> np.ndarray:
     return _sdf_eval(grid, points.reshape(-1, 3).T)[0].reshape(points.shape[:-1])
 
 
+# The object's torque-free rotation (the gyroscopic term of Euler's equations) over one substep, split from the forces:
+# in the body frame L' = L x I^-1 L, and H = sum_i L_i^2 / (2 I_i) is split into its three axis terms, each of whose
+# flows is an exact rotation of L about a body axis (McLachlan 1993, "Explicit Lie-Poisson integration and the Euler
+# equations"), composed symmetrically (second order). |L| is kept exactly at any step, so |w| <= |L| / min(I) in free
+# flight; the explicit torque -dt w x I w used before gains energy once |w| dt ~ 1 and then grows |w| quadratically
+# (issue 4: 60 rad/s at 30 fps reached 1e137 rad/s within 12 substeps).
+_GYRO_SPLIT = ((0, 0.5), (1, 0.5), (2, 1.0), (1, 0.5), (0, 0.5))  # (body axis, fraction of dt)
+
+
+def _free_rotation(L: np.ndarray, inertia: np.ndarray, dt: float) -> tuple[np.ndarray, list]:
+    """Body-frame angular momentum L (3,) after dt of torque-free rotation (principal inertia (3,)); and what
+    _free_rotation_vjp needs."""
+    L, inertia, saved = [float(v) for v in L], [float(v) for v in inertia], []
+    for i, frac in _GYRO_SPLIT:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        phi = frac * dt * L[i] / inertia[i]  # the angle turned about axis i: w_i * frac dt
+        cs, sn = float(np.cos(phi)), float(np.sin(phi))
+        saved.append((cs, sn, L[i], L[j], L[k]))
+        L[j], L[k] = cs * L[j] + sn * L[k], cs * L[k] - sn * L[j]
+    return np.array(L), saved
+
+
+def _free_rotation_vjp(saved: list, inertia: np.ndarray, dt: float, gL: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Adjoint of _free_rotation: gradient of its L out -> gradients of (L in, inertia)."""
+    g, gI = [float(v) for v in gL], [0.0, 0.0, 0.0]
+    for (i, frac), (cs, sn, li, lj, lk) in zip(reversed(_GYRO_SPLIT), reversed(saved), strict=True):
+        j, k = (i + 1) % 3, (i + 2) % 3
+        gphi = g[j] * (cs * lk - sn * lj) - g[k] * (cs * lj + sn * lk)
+        g[j], g[k] = cs * g[j] - sn * g[k], sn * g[j] + cs * g[k]
+        hi = frac * dt / float(inertia[i])
+        g[i] += gphi * hi
+        gI[i] -= gphi * hi * li / float(inertia[i])
+    return np.array(g), np.array(gI)
+
+
 def _sdf_eval(grid: dict, p: np.ndarray) -> tuple:
     """Trilinear (distance, gradient) of an SDF grid at points p (3, N); beyond the grid the distance to the grid box
     is added. Returns distance (N,), unit normal (3, N) and what _sdf_vjp needs."""
@@ -2210,9 +2245,10 @@ def _substep(c: dict, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     m6[3:, 3:] = iw
     lhs = m6 + dt * lhs
     w = vw[3:]
-    iww = iw @ w
-    ext = np.concatenate([[0.0, 0.0, -c["gravity"] * mass], -_cross(w, iww)])
-    rhs = m6 @ vw + dt * (np.concatenate([f0.sum(1), _cross(r, f0).sum(1)]) + ext)
+    wb = R.T @ w
+    Lb1, gyro = _free_rotation(inertia * wb, inertia, dt)  # momentum after the torque-free rotation (body frame)
+    rhs = np.concatenate([mass * vw[:3], R @ Lb1]) + dt * np.concatenate([f0.sum(1), _cross(r, f0).sum(1)])
+    rhs[2] -= dt * c["gravity"] * mass
     if wrench is not None:
         rhs = rhs + dt * wrench
     vw1 = np.linalg.solve(lhs, rhs)
@@ -2232,15 +2268,17 @@ def _substep(c: dict, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     q1 = q + (0.5 * dt) * np.concatenate([[-(w1 @ q[1:])], q[0] * w1 + _cross(w1, q[1:])])
     nq1 = np.sqrt(q1 @ q1)
     qn = q1 / nq1
-    saved = (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, m6, lhs, w,
-             iww, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia, sig)
+    saved = (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
+             Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
+             sig)
     return (x + dt * vw1[:3], qn, vw1, s1 * ratio, ratio), saved
 
 
 def _substep_vjp(c: dict, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tuple:
     """Adjoint of _substep: gradients of its outputs -> gradients of (x, q, vw, s, sig, hand, vo, S, wrench)."""
-    (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, m6, lhs, w,
-     iww, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia, sig) = saved
+    (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
+     Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
+     sig) = saved
     dt, P, k_n, k_d, k_f = c["dt"], r_h.shape[1], c["k_n"], c["k_d"], c["k_f"]
     w1 = vw1[3:]
     # friction limit: s_out = s1 ratio, sig_out = ratio = lim tanh(ft / lim) / (ft + eps)
@@ -2266,18 +2304,20 @@ def _substep_vjp(c: dict, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tup
     gvw1 = gvw1 + np.concatenate([gvpt.sum(1) + dt * gx1, _cross(r, gvpt).sum(1) - g0 * q[1:] + q[0] * gv
                                   + _cross(q[1:], gv)])
     gr = _skew(w1).T @ gvpt
-    # the implicit solve: lhs vw1 = rhs = M vw + dt (sum_i J_i^T f0_i + ext + wrench)
+    # the implicit solve: lhs vw1 = rhs = (m v, R L1) + dt (sum_i J_i^T f0_i + gravity + wrench), L1 the momentum
+    # after the torque-free rotation of L0 = I R^T w
     grhs = np.linalg.solve(lhs.T, gvw1)
     glhs = -np.outer(grhs, vw1)
-    gm6 = np.outer(grhs, vw) + glhs
-    gvw = m6 @ grhs
     h = dt * grhs
     gf0 = h[:3, None] + _skew(h[3:]) @ r
     gr += _skew(h[3:]).T @ f0
-    gtw = _cross(h[3:], w)
-    gvw[3:] -= _cross(iww, h[3:]) + iw @ gtw
-    giw = gm6[3:, 3:] - np.outer(gtw, w)
-    gmass = np.trace(gm6[:3, :3]) - c["gravity"] * h[2]
+    giw = glhs[3:, 3:]
+    gmass = np.trace(glhs[:3, :3]) + grhs[:3] @ vw[:3] - c["gravity"] * h[2]
+    gL0, g_inertia = _free_rotation_vjp(gyro, inertia, dt, R.T @ grhs[3:])
+    gwb = inertia * gL0
+    g_inertia += gL0 * wb
+    gvw = np.concatenate([mass * grhs[:3], R @ gwb])
+    gR_rot = np.outer(grhs[3:], Lb1) + np.outer(vw[3:], gwb)
     ga = dt * glhs
     gcc = ((ga @ uj) * uj).sum(0)
     guj = (ga + ga.T) @ (uj * cc)
@@ -2316,10 +2356,10 @@ def _substep_vjp(c: dict, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tup
     gloc = _sdf_vjp(sdf, gd[:P], R.T @ -gu_h)
     gr_h = gr[:, :P] + R @ gloc
     gx -= gr_h.sum(1)
-    gR = r_h @ gloc.T + gr_t @ c["obj"].T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia
+    gR = r_h @ gloc.T + gr_t @ c["obj"].T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia + gR_rot
     mq = (gR.reshape(9) @ _Q2R).reshape(4, 4)
     gq += (mq + mq.T) @ q
-    gS = (gmass, (R * (giw @ R)).sum(0), np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
+    gS = (gmass, (R * (giw @ R)).sum(0) + g_inertia, np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
     return gx, gq, gvw, gs, gsig, gr_h, gvo, gS, h
 
 
