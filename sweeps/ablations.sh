@@ -12,7 +12,8 @@
 #   bash sweeps/ablations.sh job K           one job (GNU parallel: ... ids | parallel -j2 bash sweeps/ablations.sh job {})
 #   SLURM_ARRAY_TASK_ID=K bash sweeps/ablations.sh
 #   bash sweeps/ablations.sh aggregate
-# Env: HAND (default shadow), SIM (default mujoco), PREFIX (default abl). The no_residual and open_loop variants
+# Env: HAND (default shadow), SIM (default mujoco), PREFIX (default abl), GRADIENT (default 1; 0 skips the gradient-MPC
+#      runs, ~15 min per clip each on 2 cores). The no_residual and open_loop variants
 # reuse the full variant's transfer / residual when they exist (run the full job first), else make them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +21,7 @@ export MUJOCO_GL="${MUJOCO_GL:-egl}"
 PREFIX="${PREFIX:-abl}"
 HAND="${HAND:-shadow}"
 SIM="${SIM:-mujoco}"
+GRADIENT="${GRADIENT:-1}"
 DATA=../shared/data
 CLIPS=("dexmv_mustard|$DATA/dexmv_relocate_mustard|50:110" "taco_017|$DATA/taco/20231104_017.pkl|20:80")
 VARIANTS=(full table5 no_curriculum no_residual open_loop)
@@ -53,7 +55,9 @@ run_job() {
   esac
   case "$variant" in
     full)
-      for p in sampling gradient; do
+      planners=(sampling)
+      [[ "$GRADIENT" == 1 ]] && planners+=(gradient)
+      for p in "${planners[@]}"; do
         mpc "${b}__full__transfer" "${b}__full__${p}" --residual "runs/${b}__full__residual/residual.pt" --planner "$p"
       done ;;
     table5 | no_curriculum)
@@ -68,8 +72,10 @@ run_job() {
       mpc "${b}__${variant}__transfer" "${b}__${variant}__sampling" \
         --residual "runs/${b}__${variant}__residual/residual.pt" --planner sampling ;;
     no_residual)
-      mpc "${b}__full__transfer" "${b}__no_residual__gradient_base" --planner gradient --model base
-      mpc "${b}__full__transfer" "${b}__no_residual__gradient_soften" --planner gradient --model base-soften
+      if [[ "$GRADIENT" == 1 ]]; then
+        mpc "${b}__full__transfer" "${b}__no_residual__gradient_base" --planner gradient --model base
+        mpc "${b}__full__transfer" "${b}__no_residual__gradient_soften" --planner gradient --model base-soften
+      fi
       mpc "${b}__full__transfer" "${b}__no_residual__sampling" --planner sampling
       mpc "${b}__full__transfer" "${b}__no_residual__open_loop" --planner open-loop ;;
     open_loop)
