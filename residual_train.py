@@ -1741,6 +1741,7 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
 def main(args: Args) -> dict:
     t_start = time.perf_counter()
     torch.set_num_threads(1)  # the loop is many small ops: extra torch threads only contend (measured ~10x)
+    torch.manual_seed(args.seed)  # the networks are initialised in build_stage3, before run_stage3 seeds its loop
     if args.sim not in SIMS:
         raise qt.InputError(f"--sim must be one of {SIMS}, got {args.sim!r}")
     if args.grad_norm not in GRAD_NORMS or args.reset_every < 0 or args.iterations < 1:
