@@ -98,10 +98,12 @@ class Args:
     """hand points (a fixed random subset of transfer.pt's point set) the gradient planner simulates"""
 
     # ---- sampling planner ----
-    samples: int = 32
+    samples: int = 64
     """control sequences sampled per MPPI iteration (the current plan is always one of them)"""
-    iterations: int = 2
-    """MPPI iterations per frame"""
+    iterations: int = 4
+    """MPPI iterations per frame. Measured, TACO 20:80 Shadow (one transfer.pt + residual.pt), rot deg / trans cm,
+    seeds 0 / 1 / 2: 32 x 2 iterations 21.4 / 9.5, 23.3 / 9.9, 14.8 / 2.5 (no S level); 64 x 2: 12.5 / 1.59 (seed 0,
+    S3); 32 x 4: 8.5 / 1.75 (S3); 64 x 4: 7.7 / 2.14, 5.7 / 1.29 (S3 both; ~4x the time of 32 x 2)"""
     temperature: float = 0.1
     """MPPI temperature as a fraction of the spread of the samples' costs (0 = keep the best sample)"""
     noise_root_pos: float = 0.01
