@@ -41,8 +41,10 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   (--grip, CorrectedSim.grip): the quasi simulator's contact acts from d_c before the surface, the target's only at
   it, so a kinematically planned grasp barely touches there, and the Shadow fingers' PD servos are weak (kp 1 N m /
   rad). Fingertips planned near the object get PD targets inside it that press with grip x m g each once the object
-  stops them (K^-1 J^T f). TACO 20:80, Shadow, same transfer.pt, then sampling MPC: grip 0 -> 1: 11.1 -> 8.4 deg,
-  1.44 -> 1.48 cm, MPJPE 26.4 -> 29.7 mm, S3 -> S2 + S3. DexMV 50:110 stays unlifted either way: the recorded
+  stops them (K^-1 J^T f). TACO 20:80, Shadow, the same transfer.pt, seeded, grip 0 -> 1: open-loop replay of the
+  stage-3 controls 40.5 -> 47.6 deg, 12.7 -> 8.0 cm (the bin is carried further); after the sampling MPC (64 x 4)
+  9.0 -> 7.7 deg, 1.68 -> 2.14 cm, MPJPE 30.4 -> 33.2 mm, S3 both: mixed, one clip. DexMV 50:110 stays unlifted
+  either way: the recorded
   grasp puts the thumb on top of the lying bottle (outward normal +z, 15-21 mm off) and the fingers under it
   (normal -z, up to 13 mm inside), i.e. inside the table it rests on.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
@@ -1128,7 +1130,7 @@ def soft_limit(x: torch.Tensor, limit: float) -> torch.Tensor:
 
 
 GRIP_RADIUS = (0.01, 0.025)  # m: a planned fingertip this near the object's surface grips fully / not at all
-ROOT_DOF = 6  # the virtual root joints lead every hand's qpos
+ROOT_DOF = len(qt.ROOT_JOINTS)  # the virtual root joints lead every hand's qpos
 
 
 class CorrectedSim(torch.nn.Module):
