@@ -1218,7 +1218,7 @@ class ControlTransform(torch.nn.Module):
     target's PD servos lose: gravity sag, lag, and the push-back of contact."""
 
     def __init__(self, cfg: ControlConfig, nq: int, actuated: np.ndarray, ctrl_scale: np.ndarray,
-                 ctrl_gain: np.ndarray, grip_n: float = 0.0):
+                 ctrl_gain: np.ndarray, grip_n: float):
         super().__init__()
         self.cfg = cfg
         ph = cfg.point_hidden
