@@ -23,7 +23,8 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   object is an open storage bin held by its wall, fingers inside: share 0.13, its hull (1,576 cm^3) fills the
   cavity the fingers are in and pushes the bin away at frame 0; CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s
   once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.1 cm).
-- Residual physics: the seed's local / global networks and FPS region sampling, at small sizes by default
+- Residual physics: the seed's local / global networks with knn region sampling (FPS, the seed's, as an option), at
+  small sizes by default
   (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training window
   with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The quasi
   simulator's contact stays QuasiSim's; CorrectedSim adds the residual wrench, recomputed from the state each frame,
@@ -33,8 +34,14 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   forcing (--reset-every 3) + per-window unit gradients (--grad-norm unit), lr 1e-3, on a fixed buffer of 6 rollouts
   around the quickstart transfer's controls, 3 fresh held-out rollouts: rotation error 38.4 -> 12.2 deg (-68 %),
   translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO bin:
-  -13 % / -16 % at 100 steps, then worse (not solved). In the full loop (2 x 100 steps, buffer around changing plans)
-  that gain does not appear yet (quickstart: errors +122 % / +73 %, worse). Residual wrench bounded at RESIDUAL_LIMIT
+  -13 % / -16 % at 100 steps, then worse (not solved). In the full loop the cut is a matter of budget: held-out
+  10-frame rotation / translation cut on the b5 transfers (MuJoCo; the seeded runs reproduce to the digit), TACO
+  Shadow 12 % / 7 % at 2 x 100 steps (fps, lr 1e-3), 45 % / 28 % at 2 x 300 (fit 200 s: over budget). knn regions
+  make a training window ~2x cheaper (`bash sweeps/bench_residual.sh regions`) and cut as much or more: 2 x 300 knn
+  steps, TACO Shadow 57 % / 59 % (fit 105 s); with lr 3e-3 (the default): TACO Shadow 38 % / 46 %, TACO EyeSight
+  35 % / 38 %, DexMV Shadow 30 % / 31 % (1e-3: 26 % / 9 %), DexMV EyeSight 22 % / 12 %, DexMV Shadow in PyBullet
+  25 % / 20 %, against 12 / 7, 20 / -6, 15 / 15, -1 / 1 and 5 / 15 % at the old default (2 x 100 fps steps, lr 1e-3);
+  stage 3 86-135 s with two runs sharing the machine. Residual wrench bounded at RESIDUAL_LIMIT
   m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients. On top of it a fixed grip
@@ -63,6 +70,7 @@ import time
 import warnings
 import weakref
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -119,17 +127,18 @@ class Args:
     """replay buffer length in frame transitions (seed 1,024)"""
     window: int = 19
     """world-model training rollout length in frames (seed 19)"""
-    fit_steps: int = 100
-    """residual-physics RAdam steps per iteration (one buffer window each; seed 256)"""
+    fit_steps: int = 300
+    """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with
+    it (module notes: TACO Shadow 12 % at 100 steps, 45 % at 300, fps regions)"""
     reset_every: int = 3
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
     many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
     roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not"""
     grad_norm: str = "unit"
     """per-window gradient normalisation of the world-model fit: unit (norm 1 for every window) | clip (norm <= 1)"""
-    lr: float = 1e-3
+    lr: float = 3e-3
     """RAdam learning rate of the residual networks (seed 1e-4: in this budget it barely moves them, outputs stay
-    ~1 % of m g)"""
+    ~1 % of m g; 1e-3 cut the held-out DexMV error by 26 % / 9 % where 3e-3 cuts it by 30 % / 31 %)"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
@@ -977,8 +986,9 @@ class ResidualConfig:
     """PointNet per-point MLP widths (seed 128, 256, 512, 1024)"""
     head_hidden: tuple[int, ...] = (64, 32)
     """prediction MLP widths after the max-pool (seed 512, 256, 128)"""
-    sampling: str = "fps"
-    """region sampling: fps (farthest point sampling, seed) | knn (the points nearest the region's centre)"""
+    sampling: Literal["knn", "fps"] = "knn"
+    """region sampling: knn (the points nearest the region's centre) | fps (farthest point sampling, seed: a Python
+    loop per point, 2x the cost of a training window for no measured accuracy gain; module notes)"""
 
 
 def _mlp(sizes, last_zero=False) -> torch.nn.Sequential:

@@ -3,7 +3,8 @@
 # MuJoCo and PyBullet: open-loop replay metrics of transfer.pt's controls before / after stage 3, world-model error
 # on held-out 10-frame transitions (analytic quasi simulator vs + residual, and the seed's Fig. 7 shares), stage-3
 # wall-clock and CPU time (the steadier figure on a shared machine) and their split; plus, side by side in one
-# process, replay-buffer collection on 1 vs 2 threads.
+# process, replay-buffer collection on 1 vs 2 threads and a world-model training window (forward + backward)
+# with fps vs knn region sampling.
 #
 # One job = one clip x simulator -> runs/${PREFIX}__CLIP__SIM/ (residual.pt, result.json, fig7_residual_share.png).
 #   bash sweeps/bench_residual.sh              every job in turn, then the table
@@ -11,6 +12,7 @@
 #   bash sweeps/bench_residual.sh job K        one job;   SLURM_ARRAY_TASK_ID=K bash sweeps/bench_residual.sh
 #   bash sweeps/bench_residual.sh aggregate    table -> runs/${PREFIX}_residual.{md,json}
 #   bash sweeps/bench_residual.sh threads      collection speed-up, 1 vs 2 threads
+#   bash sweeps/bench_residual.sh regions      one world-model training window, fps vs knn region sampling
 # Env: HAND (default shadow), PREFIX (default bres), TRANSFER_PREFIX (default bench: reuses
 #      runs/${TRANSFER_PREFIX}__CLIP__HAND/transfer.pt when it exists, else runs quasisim_transfer.py),
 #      EXTRA (extra residual_train.py flags, e.g. "--lr 3e-3").
@@ -60,6 +62,47 @@ print(json.dumps({"collect_frames": frames, "wall_s_1thread": best[1], "wall_s_2
 EOF
 }
 
+regions() {
+  local tr="runs/${TRANSFER_PREFIX}__taco_017__${HAND}"
+  [[ -f "$tr/transfer.pt" ]] ||
+    python quasisim_transfer.py --demo "$DATA/taco/20231104_017.pkl" --frames 20:80 --hand "$HAND" \
+      --run-name "${tr#runs/}"
+  python - "$tr/transfer.pt" <<'EOF'
+import json, sys, time
+from dataclasses import asdict, replace
+import numpy as np
+import torch
+import quasisim_transfer as qt
+import residual_train as rt
+
+torch.set_num_threads(1)
+base = rt.Args(transfer=sys.argv[1])
+tr = rt.load_transfer(base.transfer)
+demo = rt.demo_of(tr, base.transfer)
+hand = qt.load_hand(tr["hand"], **(tr.get("hand_params") or {}))
+sim = rt.build_target_sim(hand, demo, "mujoco", q0=np.asarray(tr["robot_qpos"][0]),
+                          **rt.scene_physics(tr, asdict(base)))
+ctrls = rt.exploration(np.asarray(tr["ctrl"], np.float64), 6, base.explore_std, rt.ctrl_scale_of(sim.model),
+                       np.random.default_rng(0))
+states = rt.collect(sim, ctrls, 1)
+windows = [(i, t0) for i in range(len(states)) for t0 in (0, 20, 40)]
+stages = {}
+for method in ("fps", "knn"):
+    torch.manual_seed(0)
+    stages[method] = rt.build_stage3(tr, hand, demo, sim, replace(base, residual=replace(base.residual,
+                                                                                          sampling=method)))
+wall = {}
+for method in ("fps", "knn", "fps", "knn"):  # interleaved: the machine is shared
+    t = time.perf_counter()
+    for i, t0 in windows:
+        rt.window_loss(stages[method], states[i], t0, base.window, base.reset_every).backward()
+    wall.setdefault(method, []).append((time.perf_counter() - t) / len(windows))
+best = {m: min(v) for m, v in wall.items()}
+print(json.dumps({"windows": len(windows), "window_frames": base.window, "step_s_fps": best["fps"],
+                  "step_s_knn": best["knn"], "speedup_knn_vs_fps": best["fps"] / best["knn"]}))
+EOF
+}
+
 aggregate() {
   python - "$PREFIX" <<'EOF'
 import glob, json, os, sys
@@ -97,10 +140,12 @@ case "${1:-all}" in
   job) job "$2" ;;
   aggregate) aggregate ;;
   threads) threads ;;
+  regions) regions ;;
   all)
     if [[ -n "${SLURM_ARRAY_TASK_ID:-}" ]]; then job "$SLURM_ARRAY_TASK_ID"; exit; fi
     for k in $(seq 0 $((${#JOBS[@]} - 1))); do job "$k"; done
     threads
+    regions
     aggregate ;;
-  *) echo "usage: $0 [all|ids|job K|aggregate|threads]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|ids|job K|aggregate|threads|regions]" >&2; exit 2 ;;
 esac
