@@ -726,6 +726,9 @@ def main(args: Args) -> dict:
             sys.exit(1)
         return out
     t_start = time.time()
+    # the gradient planner is many small ops: two benchmark jobs with torch's default threads (one per core) took
+    # 355 s each for TACO 20:80, one job alone 29 s (sampling's parallelism is mujoco.rollout's, not torch's)
+    torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     transfer = rt.load_transfer(args.transfer)
     residual = load_checkpoint(args.residual, "residual") if args.residual else None

@@ -37,8 +37,9 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   -13 % / -16 % at 100 steps, then worse (not solved). In the full loop the cut is a matter of budget: held-out
   10-frame rotation / translation cut on the b5 transfers (MuJoCo; the seeded runs reproduce to the digit), TACO
   Shadow 12 % / 7 % at 2 x 100 steps (fps, lr 1e-3), 45 % / 28 % at 2 x 300 (fit 200 s: over budget). knn regions
-  make a training window ~2x cheaper (`bash sweeps/bench_residual.sh regions`) and cut as much or more: 2 x 300 knn
-  steps, TACO Shadow 57 % / 59 % (fit 105 s); with lr 3e-3 (the default): TACO Shadow 38 % / 46 %, TACO EyeSight
+  make a training window cheaper (`bash sweeps/bench_residual.sh regions`: 0.147 vs 0.207 s, 1.4x; in the loop the
+  fit took 37 vs 73 s for 2 x 100 steps) and cut as much or more: 2 x 300 knn steps, TACO Shadow 57 % / 59 %
+  (fit 105 s); with lr 3e-3 (the default): TACO Shadow 38 % / 46 %, TACO EyeSight
   35 % / 38 %, DexMV Shadow 30 % / 31 % (1e-3: 26 % / 9 %), DexMV EyeSight 22 % / 12 %, DexMV Shadow in PyBullet
   25 % / 20 %, against 12 / 7, 20 / -6, 15 / 15, -1 / 1 and 5 / 15 % at the old default (2 x 100 fps steps, lr 1e-3);
   stage 3 86-135 s with two runs sharing the machine. Residual wrench bounded at RESIDUAL_LIMIT
@@ -988,7 +989,7 @@ class ResidualConfig:
     """prediction MLP widths after the max-pool (seed 512, 256, 128)"""
     sampling: Literal["knn", "fps"] = "knn"
     """region sampling: knn (the points nearest the region's centre) | fps (farthest point sampling, seed: a Python
-    loop per point, 2x the cost of a training window for no measured accuracy gain; module notes)"""
+    loop per point, 1.4x the cost of a training window for no measured accuracy gain; module notes)"""
 
 
 def _mlp(sizes, last_zero=False) -> torch.nn.Sequential:
