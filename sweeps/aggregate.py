@@ -2,9 +2,11 @@
 
     python sweeps/aggregate.py --runs 'runs/bench__*' --out runs/bench_summary
 
-Reads each run's mpc_track.json (the JSON last line of mpc_track.py). Writes OUT.md (one row per clip, then one row
+Reads each run's mpc_track.json (the JSON last line of mpc_track.py). Writes OUT.md (one row per run, then one row
 per hand x simulator x planner group with means and success rates over its clips), OUT.json and OUT.png, and prints
-the groups as one JSON object on its last line.
+the groups as one JSON object on its last line. Runs of one clip and configuration with several MPC seeds (run names
+ending __seedK, bench_transfer.sh MPC_SEEDS) are first averaged per clip (success: the fraction of seeds); the group
+then also reports runs and, per error metric, the mean over clips of the spread (std) over seeds.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import tyro
 METRICS = ("rot_err_deg", "trans_err_cm", "mpjpe_mm", "cd_mm", "success_s1", "success_s2", "success_s3",
            "penetration_max_mm", "penetration_mean_mm", "wall_s")
 STAGES = ("transfer", "residual", "open-loop", "gradient", "sampling")
+SPREAD = ("rot_err_deg", "trans_err_cm", "mpjpe_mm")  # metrics whose spread over MPC seeds is reported
 
 
 @dataclass
@@ -48,6 +51,7 @@ def load_rows(patterns) -> list[dict]:
             parts = row["run"].split("__")
             row["clip"] = parts[1] if len(parts) > 2 else row["run"]
             row["config"] = "__".join(parts[2:]) if len(parts) > 2 else "-"
+            row["seed"] = int(parts[-1][len("seed"):]) if len(parts) > 3 and parts[-1].startswith("seed") else 0
             demo = str(row.get("demo", ""))
             row["set"] = "synthetic" if demo.startswith("synthetic:") else "real"
             row.setdefault("model", "-")
@@ -62,10 +66,17 @@ def group_rows(rows: list[dict], keys) -> list[dict]:
     out = []
     for key, rs in sorted(groups.items()):
         g = dict(zip(keys, key, strict=True))
-        g["clips"] = len(rs)
+        by_clip: dict[str, list[dict]] = {}
+        for r in rs:
+            by_clip.setdefault(r["clip"], []).append(r)
+        g["clips"], g["runs"] = len(by_clip), len(rs)
         for m in METRICS:
-            vals = [float(r[m]) for r in rs if m in r and r[m] is not None]
-            g[m] = float(np.mean(vals)) if vals else None  # for success_*: the fraction of clips
+            per_clip = [[float(r[m]) for r in c if r.get(m) is not None] for c in by_clip.values()]
+            per_clip = [v for v in per_clip if v]
+            # for success_*: the fraction of clips (of seeds within a clip)
+            g[m] = float(np.mean([np.mean(v) for v in per_clip])) if per_clip else None
+            if m in SPREAD and any(len(v) > 1 for v in per_clip):
+                g[f"{m}_seed_std"] = float(np.mean([np.std(v) for v in per_clip if len(v) > 1]))
         for s in STAGES:
             vals = [float(r["stage_wall_s"][s]) for r in rs if s in r.get("stage_wall_s", {})]
             if vals:
@@ -139,7 +150,7 @@ def main(args: Args) -> dict:
     with open(args.out + ".json", "w") as f:
         json.dump({"groups": groups, "clips": rows}, f, indent=1)
     plot(args.out + ".png", groups, keys)
-    out = {"groups": groups, "clips": len(rows), "table": args.out + ".md"}
+    out = {"groups": groups, "clips": len({r["clip"] for r in rows}), "runs": len(rows), "table": args.out + ".md"}
     print(json.dumps(out))
     return out
 

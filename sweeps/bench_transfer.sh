@@ -14,6 +14,8 @@
 #   bash sweeps/bench_transfer.sh aggregate             table from the run folders -> runs/bench_transfer.{md,json,png}
 # Env: CLIPS (real | synthetic | all, default all), HANDS (default "shadow eyesight"), SIMS (default
 #      "mujoco pybullet"), MUJOCO_PLANNERS (default "sampling gradient"), PYBULLET_PLANNERS (default "gradient"),
+#      MPC_SEEDS (default "0"; several, e.g. "0 1 2": one MPC run per seed, named __seedK for K > 0, and the
+#      table averages them per clip with their spread: one seed's DexMV rotation error ranged 7.9-29 deg),
 #      PREFIX (run-name prefix, default bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,6 +25,7 @@ HANDS=(${HANDS:-shadow eyesight})
 SIMS=(${SIMS:-mujoco pybullet})
 MUJOCO_PLANNERS="${MUJOCO_PLANNERS:-sampling gradient}"
 PYBULLET_PLANNERS="${PYBULLET_PLANNERS:-gradient}"
+MPC_SEEDS=(${MPC_SEEDS:-0})
 DATA=../shared/data
 # name|demo spec|frames window (60 frames: DexMV's lift of the mustard bottle, TACO's lift-off of the tool)
 REAL=("dexmv_mustard|$DATA/dexmv_relocate_mustard|50:110" "taco_017|$DATA/taco/20231104_017.pkl|20:80")
@@ -53,9 +56,13 @@ run_job() {
     planners="$MUJOCO_PLANNERS"
     [[ "$sim" == pybullet ]] && planners="$PYBULLET_PLANNERS"
     for planner in $planners; do
-      python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
-        --residual "runs/${base}__${sim}__residual/residual.pt" --sim "$sim" --planner "$planner" \
-        --run-name "${base}__${sim}__${planner}"
+      for seed in "${MPC_SEEDS[@]}"; do
+        local tag=""
+        [[ "$seed" != 0 ]] && tag="__seed${seed}"
+        python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
+          --residual "runs/${base}__${sim}__residual/residual.pt" --sim "$sim" --planner "$planner" \
+          --seed "$seed" --run-name "${base}__${sim}__${planner}${tag}"
+      done
     done
   done
 }

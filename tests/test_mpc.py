@@ -236,9 +236,11 @@ def test_gradient_mpc_through_residual_stage_and_pybullet(hand, tmp_path, monkey
 
 
 def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
-    """sweeps/aggregate.py: one row per clip, group means, success = fraction of clips, JSON last line."""
+    """sweeps/aggregate.py: one row per run, seeds of a clip averaged first (with their spread), group means over
+    clips, success = fraction of clips, JSON last line."""
     rows = [("bench__a__shadow__mujoco__sampling", "x.pkl", 10.0, 1.0, 1), ("bench__b__shadow__mujoco__sampling",
-            "synthetic:lift:box", 20.0, 3.0, 0), ("bench__c__shadow__mujoco__sampling", "y.pkl", 30.0, 5.0, 0)]
+            "synthetic:lift:box", 20.0, 3.0, 0), ("bench__c__shadow__mujoco__sampling", "y.pkl", 30.0, 5.0, 0),
+            ("bench__a__shadow__mujoco__sampling__seed1", "x.pkl", 14.0, 3.0, 0)]
     for run, demo, rot, trans, s3 in rows:
         (tmp_path / run).mkdir()
         out = {"rot_err_deg": rot, "trans_err_cm": trans, "mpjpe_mm": 1.0, "cd_mm": 1.0, "success_s1": 0.0,
@@ -250,10 +252,13 @@ def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
                         "--out", str(tmp_path / "summary")], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     last = json.loads(p.stdout.strip().splitlines()[-1])
-    assert last["clips"] == 3
+    assert last["clips"] == 3 and last["runs"] == 4
     groups = {g["set"]: g for g in last["groups"]}
-    assert groups["real"]["clips"] == 2 and groups["real"]["rot_err_deg"] == pytest.approx(20.0)
-    assert groups["real"]["success_s3"] == pytest.approx(0.5) and groups["synthetic"]["trans_err_cm"] == 3.0
+    assert groups["real"]["clips"] == 2 and groups["real"]["runs"] == 3
+    assert groups["real"]["rot_err_deg"] == pytest.approx((12.0 + 30.0) / 2)  # clip a: mean of its two seeds
+    assert groups["real"]["rot_err_deg_seed_std"] == pytest.approx(2.0)
+    assert groups["real"]["success_s3"] == pytest.approx(0.25) and groups["synthetic"]["trans_err_cm"] == 3.0
+    assert "rot_err_deg_seed_std" not in groups["synthetic"]
     assert groups["real"]["wall_s_transfer"] == 100.0
     md = (tmp_path / "summary.md").read_text()
     assert md.count("| a | shadow__mujoco__sampling |") == 1 and (tmp_path / "summary.png").is_file()
