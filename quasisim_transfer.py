@@ -2404,8 +2404,8 @@ class _Frame(torch.autograd.Function):
 def _second_moments(inertia_diag: np.ndarray) -> np.ndarray:
     """Principal second moments of mass (integral of x^2, y^2, z^2 dm) of principal moments of inertia; S keeps the
     inertia through their logs, so identification can only reach real bodies (I_a + I_b >= I_c): a free diagonal
-    went to [2.98, 8.34, 2.10]e-5 (session 3). An impossible inertia given to set_S becomes a real body by clipping
-    its moments at MIN_MOMENT_SHARE of their sum."""
+    went to [2.98, 8.34, 2.10]e-5 (session 3). An impossible inertia given to set_S is moved to the nearest such
+    body with no moment below MIN_MOMENT_SHARE of their sum."""
     inertia = np.asarray(inertia_diag, np.float64)
     half = inertia.sum() / 2
     return np.maximum(half - inertia, MIN_MOMENT_SHARE * half)
@@ -2418,10 +2418,10 @@ class QuasiSim(torch.nn.Module):
     """Differentiable quasi-physical simulator: a kinematic hand point set, one rigid object, a table (DESIGN §5).
 
     Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
-    mass; held as second moments of mass, so always a physical body), lin_damping [N s/m], ang_damping [N m s].
-    Poses in and out are the object mesh frame's (pos, wxyz quat); internally the state is the centre of mass's.
-    `rollout` is differentiable wrt hand points (hence controls) and S. float64 throughout (the inner loop is numpy
-    float64).
+    mass; parametrised by the second moments of mass, so always a physical body), lin_damping [N s/m], ang_damping
+    [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
+    internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
+    float64 throughout (the inner loop is numpy float64).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,
