@@ -2401,25 +2401,11 @@ class _Frame(torch.autograd.Function):
                 *gS, torch.from_numpy(gwr) if ctx.has_wrench else None)
 
 
-def _second_moments(inertia_diag: np.ndarray) -> np.ndarray:
-    """Principal second moments of mass (integral of x^2, y^2, z^2 dm) of principal moments of inertia; S keeps the
-    inertia through their logs, so identification can only reach real bodies (I_a + I_b >= I_c): a free diagonal
-    went to [2.98, 8.34, 2.10]e-5 (session 3). An impossible inertia given to set_S is moved to the nearest such
-    body with no moment below MIN_MOMENT_SHARE of their sum."""
-    inertia = np.asarray(inertia_diag, np.float64)
-    half = inertia.sum() / 2
-    return np.maximum(half - inertia, MIN_MOMENT_SHARE * half)
-
-
-MIN_MOMENT_SHARE = 1e-3
-
-
 class QuasiSim(torch.nn.Module):
     """Differentiable quasi-physical simulator: a kinematic hand point set, one rigid object, a table (DESIGN §5).
 
     Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
-    mass; parametrised by the second moments of mass, so always a physical body), lin_damping [N s/m], ang_damping
-    [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
+    mass), lin_damping [N s/m], ang_damping [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
     internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
     float64 throughout (the inner loop is numpy float64).
     """
@@ -2457,26 +2443,23 @@ class QuasiSim(torch.nn.Module):
         self.register_buffer("object_points", torch.tensor(hv - hull.center_mass, dtype=f64))
         self._guess = None  # the last culled rollout's trajectory: where to look for contacts next time
         self.log_mass = torch.nn.Parameter(torch.tensor(np.log(mass), dtype=f64))
-        self.log_moments = torch.nn.Parameter(torch.tensor(np.log(_second_moments(inertia)), dtype=f64))
+        self.log_inertia = torch.nn.Parameter(torch.tensor(np.log(inertia), dtype=f64))
         self.log_lin_damping = torch.nn.Parameter(torch.tensor(np.log(1e-3), dtype=f64))
         self.log_ang_damping = torch.nn.Parameter(torch.tensor(np.log(1e-5), dtype=f64))
 
     # ---- S ----
     def S(self) -> dict:
-        moments = self.log_moments.exp()
-        return dict(mass=self.log_mass.exp(), inertia_diag=moments.sum() - moments,
+        return dict(mass=self.log_mass.exp(), inertia_diag=self.log_inertia.exp(),
                     lin_damping=self.log_lin_damping.exp(), ang_damping=self.log_ang_damping.exp())
 
     def set_S(self, S: dict) -> None:
         with torch.no_grad():
-            moments = _second_moments(np.asarray(torch.as_tensor(S["inertia_diag"], dtype=torch.float64)))
-            self.log_moments.copy_(torch.as_tensor(np.log(moments)))
-            for name, p in (("mass", self.log_mass), ("lin_damping", self.log_lin_damping),
-                            ("ang_damping", self.log_ang_damping)):
+            for name, p in (("mass", self.log_mass), ("inertia_diag", self.log_inertia),
+                            ("lin_damping", self.log_lin_damping), ("ang_damping", self.log_ang_damping)):
                 p.copy_(torch.as_tensor(S[name], dtype=p.dtype).log())
 
     def S_parameters(self) -> list[torch.nn.Parameter]:
-        return [self.log_mass, self.log_moments, self.log_lin_damping, self.log_ang_damping]
+        return [self.log_mass, self.log_inertia, self.log_lin_damping, self.log_ang_damping]
 
     # ---- geometry ----
     def sdf_lookup(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

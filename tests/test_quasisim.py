@@ -237,21 +237,6 @@ def test_identification_recovers_known_S():
     assert abs(S["inertia_diag"][2] / 1.5e-4 - 1) < 0.1, (S, info)  # the push turns it about z only
 
 
-def test_S_is_always_a_physical_body():
-    """Inertia through second moments of mass: any parameter value gives I_a + I_b >= I_c; a physical inertia
-    round-trips through set_S, an impossible one is moved onto a physical one."""
-    sim = box_sim()
-    physical = [3e-5, 4e-5, 6e-5]
-    sim.set_S(dict(mass=0.1, inertia_diag=physical, lin_damping=1e-3, ang_damping=1e-5))
-    assert np.allclose(sim.S()["inertia_diag"].detach().numpy(), physical, rtol=1e-12)
-    sim.set_S(dict(mass=0.1, inertia_diag=[2.98e-5, 8.34e-5, 2.10e-5], lin_damping=1e-3, ang_damping=1e-5))
-    with torch.no_grad():
-        for _ in range(20):
-            inertia = np.sort(sim.S()["inertia_diag"].numpy())
-            assert inertia[0] > 0 and inertia[0] + inertia[1] >= inertia[2] * (1 - 1e-12)
-            sim.log_moments.normal_(-10.0, 3.0)
-
-
 def test_curriculum_presets_and_overrides():
     t4, t5, none = (qt.curriculum_rows(n) for n in ("table4", "table5", "none"))
     assert len(t4) == 10 and len(t5) == 7 and none == t4[-1:]

@@ -90,7 +90,7 @@ def test_gradients_with_spin_and_anisotropic_inertia_match_finite_differences():
     """The torque-free rotation's adjoint (inertia, angular velocity, pose) inside a contact rollout."""
     box = trimesh.creation.box((0.06, 0.04, 0.03))
     sim = qt.QuasiSim(box.vertices, box.faces, fps=30, substeps=2, table_z=0.0)
-    sim.set_S(dict(mass=0.1, inertia_diag=[3e-5, 4e-5, 6e-5], lin_damping=1e-3, ang_damping=1e-5))
+    sim.set_S(dict(mass=0.1, inertia_diag=[2e-5, 4e-5, 7e-5], lin_damping=1e-3, ang_damping=1e-5))
     soft = dict(alpha=0.0, d_c=0.01, k_n=2e3, k_d=20.0, k_f=1e4, mu=0.5)
     rng = np.random.default_rng(2)
     T = 8
@@ -110,10 +110,10 @@ def test_gradients_with_spin_and_anisotropic_inertia_match_finite_differences():
         return (torch.cat([out["pos"][-1], out["quat"][-1]]) * wv).sum() + out["quat"][3:, 1].sum()
 
     loss().backward()
-    grads = [(sim.log_moments, (i,), sim.log_moments.grad[i].item()) for i in range(3)]
+    grads = [(sim.log_inertia, (i,), sim.log_inertia.grad[i].item()) for i in range(3)]
     grads += [(sim.log_mass, (), sim.log_mass.grad.item()), (sim.log_ang_damping, (), sim.log_ang_damping.grad.item())]
     grads += [(w0, (i,), w0.grad[i].item()) for i in range(3)] + [(ctrl, (5, 0, 1), ctrl.grad[5, 0, 1].item())]
-    assert abs(grads[0][2]) > 1e-2 and max(abs(g) for _, _, g in grads[5:8]) > 1e-3  # inertia and spin matter
+    assert abs(grads[0][2]) > 1e-2 and abs(grads[5][2]) > 1e-3  # inertia and spin really matter
     eps = 1e-6
     with torch.no_grad():
         for p, idx, g in grads:
