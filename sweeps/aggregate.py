@@ -51,7 +51,10 @@ def load_rows(patterns) -> list[dict]:
             parts = row["run"].split("__")
             row["clip"] = parts[1] if len(parts) > 2 else row["run"]
             row["config"] = "__".join(parts[2:]) if len(parts) > 2 else "-"
-            row["seed"] = int(parts[-1][len("seed"):]) if len(parts) > 3 and parts[-1].startswith("seed") else 0
+            seeded = len(parts) > 3 and parts[-1].startswith("seed") and parts[-1][len("seed"):].isdigit()
+            row["seed"] = int(parts[-1][len("seed"):]) if seeded else 0
+            # the clip and configuration a run belongs to, whatever its MPC seed
+            row["case"] = "__".join(parts[:-1] if seeded else parts)
             demo = str(row.get("demo", ""))
             row["set"] = "synthetic" if demo.startswith("synthetic:") else "real"
             row.setdefault("model", "-")
@@ -66,12 +69,12 @@ def group_rows(rows: list[dict], keys) -> list[dict]:
     out = []
     for key, rs in sorted(groups.items()):
         g = dict(zip(keys, key, strict=True))
-        by_clip: dict[str, list[dict]] = {}
+        by_case: dict[str, list[dict]] = {}
         for r in rs:
-            by_clip.setdefault(r["clip"], []).append(r)
-        g["clips"], g["runs"] = len(by_clip), len(rs)
+            by_case.setdefault(r["case"], []).append(r)
+        g["clips"], g["runs"] = len(by_case), len(rs)
         for m in METRICS:
-            per_clip = [[float(r[m]) for r in c if r.get(m) is not None] for c in by_clip.values()]
+            per_clip = [[float(r[m]) for r in c if r.get(m) is not None] for c in by_case.values()]
             per_clip = [v for v in per_clip if v]
             # for success_*: the fraction of clips (of seeds within a clip)
             g[m] = float(np.mean([np.mean(v) for v in per_clip])) if per_clip else None
