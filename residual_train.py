@@ -130,7 +130,7 @@ class Args:
     """world-model training rollout length in frames (seed 19)"""
     fit_steps: int = 300
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with
-    it (module notes: TACO Shadow 12 % at 100 steps, 45 % at 300, fps regions)"""
+    it (module notes: TACO Shadow rotation 12 % at 100 steps, 45 % at 300, fps regions)"""
     reset_every: int = 3
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
     many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always

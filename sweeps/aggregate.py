@@ -52,7 +52,6 @@ def load_rows(patterns) -> list[dict]:
             row["clip"] = parts[1] if len(parts) > 2 else row["run"]
             row["config"] = "__".join(parts[2:]) if len(parts) > 2 else "-"
             seeded = len(parts) > 3 and parts[-1].startswith("seed") and parts[-1][len("seed"):].isdigit()
-            row["seed"] = int(parts[-1][len("seed"):]) if seeded else 0
             # the clip and configuration a run belongs to, whatever its MPC seed
             row["case"] = "__".join(parts[:-1] if seeded else parts)
             demo = str(row.get("demo", ""))
