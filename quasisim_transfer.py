@@ -2449,7 +2449,12 @@ class QuasiSim(torch.nn.Module):
 
     # ---- S ----
     def S(self) -> dict:
-        return dict(mass=self.log_mass.exp(), inertia_diag=self.log_inertia.exp(),
+        """The parameters as values. Identification moves the principal moments freely in log space and can leave
+        the triangle inequality (b5: DexMV EyeSight ended at I = [3.4, 4.2, 11.2]e-4); the largest moment is clamped
+        to the sum of the other two, so every S is a rigid body (a physical S is returned unchanged)."""
+        inertia = self.log_inertia.exp()
+        inertia = torch.minimum(inertia, inertia[[1, 0, 0]] + inertia[[2, 2, 1]])
+        return dict(mass=self.log_mass.exp(), inertia_diag=inertia,
                     lin_damping=self.log_lin_damping.exp(), ang_damping=self.log_ang_damping.exp())
 
     def set_S(self, S: dict) -> None:

@@ -237,6 +237,17 @@ def test_identification_recovers_known_S():
     assert abs(S["inertia_diag"][2] / 1.5e-4 - 1) < 0.1, (S, info)  # the push turns it about z only
 
 
+def test_S_is_always_a_rigid_body():
+    sim = box_sim()
+    physical = dict(mass=0.3, inertia_diag=[2e-4, 3e-4, 4e-4], lin_damping=1e-3, ang_damping=1e-5)
+    sim.set_S(physical)
+    assert np.allclose(sim.S()["inertia_diag"].detach().numpy(), physical["inertia_diag"], rtol=1e-12)
+    sim.set_S(dict(physical, inertia_diag=[3.4e-4, 4.2e-4, 11.2e-4]))  # where a b5 identification ended
+    inertia = sim.S()["inertia_diag"].detach().numpy()
+    assert np.allclose(inertia, [3.4e-4, 4.2e-4, 7.6e-4], rtol=1e-12)
+    assert (inertia <= inertia.sum() - inertia + 1e-15).all()
+
+
 def test_curriculum_presets_and_overrides():
     t4, t5, none = (qt.curriculum_rows(n) for n in ("table4", "table5", "none"))
     assert len(t4) == 10 and len(t5) == 7 and none == t4[-1:]

@@ -90,7 +90,7 @@ def test_gradients_with_spin_and_anisotropic_inertia_match_finite_differences():
     """The torque-free rotation's adjoint (inertia, angular velocity, pose) inside a contact rollout."""
     box = trimesh.creation.box((0.06, 0.04, 0.03))
     sim = qt.QuasiSim(box.vertices, box.faces, fps=30, substeps=2, table_z=0.0)
-    sim.set_S(dict(mass=0.1, inertia_diag=[2e-5, 4e-5, 7e-5], lin_damping=1e-3, ang_damping=1e-5))
+    sim.set_S(dict(mass=0.1, inertia_diag=[2e-5, 4e-5, 5.5e-5], lin_damping=1e-3, ang_damping=1e-5))
     soft = dict(alpha=0.0, d_c=0.01, k_n=2e3, k_d=20.0, k_f=1e4, mu=0.5)
     rng = np.random.default_rng(2)
     T = 8
