@@ -74,8 +74,12 @@ class Args:
     curriculum_table: tuple[tuple[float, float, float, float, float, float], ...] | None = None
     """the curriculum itself, overriding the preset: rows of (alpha, d_c [m], k_n [N/m], k_d [N s/m], k_f [N/m], mu);
     stiffnesses are whole-hand values (each of P points gets 1/P); row 1 with alpha > 0 is the point-set stage"""
-    substeps: int = 1
-    """simulator substeps per demo frame (linearly implicit, so 1 is stable at the stiffest row)"""
+    substeps: int = 4
+    """simulator substeps per demo frame. Linearly implicit, so 1 is already stable, but not accurate: TACO Shadow
+    20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
+    table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
+    (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
+    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm); stages 1-2 take ~2x as long"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
