@@ -79,7 +79,8 @@ class Args:
     20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
     table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
     (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
-    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm); stages 1-2 take ~2x as long"""
+    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: the stiffest-row rollout 2.5x (sweeps/bench_quasisim.sh: 190.7 vs
+    75.9 ms forward + backward), stages 1-2 ~2x"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
