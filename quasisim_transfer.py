@@ -24,19 +24,21 @@ import time
 import warnings
 import zipfile
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import mujoco
+import numba
 import numpy as np
 import scipy.optimize
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.spatial
 import scipy.spatial.transform
-import scipy.special
 import torch
 import tqdm
 import trimesh
 import tyro
+from numba.typed import List
 
 
 @dataclass
@@ -2095,39 +2097,82 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
     return sdf
 
 
-# The simulator's inner loop is numpy with hand-written adjoints (each substep and each SDF lookup one autograd node):
-# the torch version spent its time in per-op dispatch (~250 tiny ops per substep, forward and again in backward, ~3 us
-# each); numpy ops cost about a third of that and the adjoint needs no graph. Vectors are stored along the first axis,
-# (3, N), so that per-contact dot products reduce over rows (summing over a trailing axis of 3 is ~5x slower).
-_ROLL1, _ROLL2 = [1, 2, 0], [2, 0, 1]
-_CORNER_BITS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-_CORNER_SIGN = np.concatenate([np.ones((1, 8)), _CORNER_BITS.T * 2.0 - 1])[:, :, None]  # d(weight)/df of each corner
+# The simulator's inner loop is numba-compiled numpy with hand-written adjoints (each frame's substeps and each SDF
+# lookup one autograd node). The torch version spent its time in per-op dispatch (~250 tiny ops per substep, ~3 us
+# each); interpreted numpy still paid ~1-2 us per op, ~0.25 ms per substep whatever the point count (bench_quasisim:
+# 190 ms for one 60-frame rollout at 4 substeps); compiled, an op costs what its arithmetic costs. Vectors are stored
+# along the first axis, (3, N), as in the numpy version it replaced. Compiled once per machine (cache=True: ~1 min,
+# then ~1 s to load); every array that enters is C-contiguous float64, so one signature serves every call.
+_JIT = numba.njit(cache=True)
+_GYRO_AXIS = np.array([0, 1, 2, 1, 0])  # (body axis, fraction of dt) of the split below
+_GYRO_FRAC = np.array([0.5, 0.5, 1.0, 0.5, 0.5])
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b for (3, ...) arrays (np.cross is ~2x slower at these sizes)."""
-    return a.take(_ROLL1, 0) * b.take(_ROLL2, 0) - a.take(_ROLL2, 0) * b.take(_ROLL1, 0)
+class SDFGrid(NamedTuple):
+    """An object's SDF grid in the lookup form of _sdf_eval (see sdf_grid)."""
+    table: np.ndarray  # (V, 4): distance and its gradient per voxel, the (X, Y, Z) grid in C order
+    origin: np.ndarray  # (3,): the first voxel's position in the mesh frame [m]
+    spacing: float  # [m]
+    hi: np.ndarray  # (3,): the last voxel's index per axis (as float)
+    strides: np.ndarray  # (3,) int64: table rows per unit step along each axis
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    """[v]x: _skew(v) @ r = v x r."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+class Contacts(NamedTuple):
+    """What a frame's substeps need besides the state (QuasiSim._point_params): per contact point (N = P hand points,
+    then the table's hull points) the coefficients, and the scene's constants."""
+    grid: SDFGrid
+    obj: np.ndarray  # (3, n_o): the hull points that meet the table, about the centre of mass (object frame)
+    up: np.ndarray  # (3, n_o): the table's push direction
+    far: np.ndarray  # (n_o,): the table gap when there is no table
+    zeros: np.ndarray  # (3, n_o): the table's velocity
+    com: np.ndarray  # (3, 1): the centre of mass in the mesh frame
+    dt: float  # substep [s]
+    fps: float
+    substeps: int
+    gravity: float
+    has_table: bool
+    table_z: float
+    k_n: np.ndarray  # (N,) each below: per contact
+    k_d: np.ndarray
+    k_f: np.ndarray
+    mu: np.ndarray
+    beta: np.ndarray  # softplus sharpness [1/m]
+    bdc: np.ndarray  # beta * d_c
+    kdt: np.ndarray  # dt k_n + k_d
 
 
-def sdf_grid(sdf: dict) -> dict:
-    """The lookup form of a build_object_sdf grid: (distance, gradient) per voxel as one (V, 4) table, strides and
-    the 8 corner offsets of a cell, for _sdf_eval."""
+def sdf_grid(sdf: dict) -> SDFGrid:
+    """The lookup form of a build_object_sdf grid: (distance, gradient) per voxel as one (V, 4) table, for _sdf_eval."""
     vals = np.concatenate([sdf["values"][..., None], sdf["grad"]], -1).astype(np.float64)
     shape = np.array(vals.shape[:3])
-    strides = np.array([shape[1] * shape[2], shape[2], 1])
-    return dict(table=vals.reshape(-1, 4), origin=np.asarray(sdf["origin"], np.float64)[:, None],
-                spacing=sdf["spacing"], hi=(shape - 1.0)[:, None], strides=strides.astype(np.float64),
-                corners=(_CORNER_BITS @ strides)[:, None])
+    return SDFGrid(table=np.ascontiguousarray(vals.reshape(-1, 4)), spacing=float(sdf["spacing"]),
+                   origin=np.ascontiguousarray(sdf["origin"], np.float64), hi=shape - 1.0,
+                   strides=np.array([shape[1] * shape[2], shape[2], 1], np.int64))
 
 
-def sdf_distance(grid: dict, points: np.ndarray) -> np.ndarray:
+def sdf_distance(grid: SDFGrid, points: np.ndarray) -> np.ndarray:
     """Signed distance (m) of points (..., 3) in the mesh frame: the quasi simulator's own trilinear lookup."""
-    return _sdf_eval(grid, points.reshape(-1, 3).T)[0].reshape(points.shape[:-1])
+    p = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3).T)
+    return _sdf_eval(grid, p)[0].reshape(points.shape[:-1])
+
+
+@_JIT
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b for (3, ...) arrays."""
+    out = np.empty_like(a)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
+
+
+@_JIT
+def _skew(v: np.ndarray) -> np.ndarray:
+    """[v]x: _skew(v) @ r = v x r."""
+    m = np.zeros((3, 3))
+    m[0, 1], m[0, 2], m[1, 2] = -v[2], v[1], -v[0]
+    m[1, 0], m[2, 0], m[2, 1] = v[2], -v[1], v[0]
+    return m
 
 
 # The object's torque-free rotation (the gyroscopic term of Euler's equations) over one substep, split from the forces:
@@ -2136,63 +2181,91 @@ def sdf_distance(grid: dict, points: np.ndarray) -> np.ndarray:
 # equations"), composed symmetrically (second order). |L| is kept exactly at any step, so |w| <= |L| / min(I) in free
 # flight; the explicit torque -dt w x I w used before gains energy once |w| dt ~ 1 and then grows |w| quadratically
 # (issue 4: 60 rad/s at 30 fps reached 1e137 rad/s within 12 substeps).
-_GYRO_SPLIT = ((0, 0.5), (1, 0.5), (2, 1.0), (1, 0.5), (0, 0.5))  # (body axis, fraction of dt)
-
-
-def _free_rotation(L: np.ndarray, inertia: np.ndarray, dt: float) -> tuple[np.ndarray, list]:
+@_JIT
+def _free_rotation(L: np.ndarray, inertia: np.ndarray, dt: float) -> tuple:
     """Body-frame angular momentum L (3,) after dt of torque-free rotation (principal inertia (3,)); and what
-    _free_rotation_vjp needs."""
-    L, inertia, saved = [float(v) for v in L], [float(v) for v in inertia], []
-    for i, frac in _GYRO_SPLIT:
+    _free_rotation_vjp needs, (5, 5): per split step cos, sin of the angle and L_i, L_j, L_k before it."""
+    L, saved = L.copy(), np.empty((5, 5))
+    for m in range(5):
+        i = _GYRO_AXIS[m]
         j, k = (i + 1) % 3, (i + 2) % 3
-        phi = frac * dt * L[i] / inertia[i]  # the angle turned about axis i: w_i * frac dt
-        cs, sn = float(np.cos(phi)), float(np.sin(phi))
-        saved.append((cs, sn, L[i], L[j], L[k]))
+        phi = _GYRO_FRAC[m] * dt * L[i] / inertia[i]  # the angle turned about axis i: w_i * frac dt
+        cs, sn = np.cos(phi), np.sin(phi)
+        saved[m, 0], saved[m, 1], saved[m, 2], saved[m, 3], saved[m, 4] = cs, sn, L[i], L[j], L[k]
         L[j], L[k] = cs * L[j] + sn * L[k], cs * L[k] - sn * L[j]
-    return np.array(L), saved
+    return L, saved
 
 
-def _free_rotation_vjp(saved: list, inertia: np.ndarray, dt: float, gL: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+@_JIT
+def _free_rotation_vjp(saved: np.ndarray, inertia: np.ndarray, dt: float, gL: np.ndarray) -> tuple:
     """Adjoint of _free_rotation: gradient of its L out -> gradients of (L in, inertia)."""
-    g, gI = [float(v) for v in gL], [0.0, 0.0, 0.0]
-    for (i, frac), (cs, sn, li, lj, lk) in zip(reversed(_GYRO_SPLIT), reversed(saved), strict=True):
+    g, gI = gL.copy(), np.zeros(3)
+    for m in range(4, -1, -1):
+        i = _GYRO_AXIS[m]
         j, k = (i + 1) % 3, (i + 2) % 3
+        cs, sn, li, lj, lk = saved[m, 0], saved[m, 1], saved[m, 2], saved[m, 3], saved[m, 4]
         gphi = g[j] * (cs * lk - sn * lj) - g[k] * (cs * lj + sn * lk)
         g[j], g[k] = cs * g[j] - sn * g[k], sn * g[j] + cs * g[k]
-        hi = frac * dt / float(inertia[i])
+        hi = _GYRO_FRAC[m] * dt / inertia[i]
         g[i] += gphi * hi
-        gI[i] -= gphi * hi * li / float(inertia[i])
-    return np.array(g), np.array(gI)
+        gI[i] -= gphi * hi * li / inertia[i]
+    return g, gI
 
 
-def _sdf_eval(grid: dict, p: np.ndarray) -> tuple:
+@_JIT
+def _sdf_eval(grid: SDFGrid, p: np.ndarray) -> tuple:
     """Trilinear (distance, gradient) of an SDF grid at points p (3, N); beyond the grid the distance to the grid box
     is added. Returns distance (N,), unit normal (3, N) and what _sdf_vjp needs."""
-    if not np.isfinite(p).all():
-        raise FloatingPointError("SDF lookup: a hand point's position is not finite (the simulation diverged)")
-    u = (p - grid["origin"]) / grid["spacing"]
-    uc = np.minimum(np.maximum(u, 0.0), grid["hi"])
-    i0 = np.minimum(np.floor(uc), grid["hi"] - 1)
-    f = uc - i0
-    corner = np.take(grid["table"], (grid["strides"] @ i0).astype(np.int64) + grid["corners"], axis=0)  # (8, N, 4)
-    a = np.stack([1 - f, f])[_CORNER_BITS.T, np.arange(3)[:, None]]  # (3, 8, N): per axis, each corner's weight
-    a01 = a[0] * a[1]
-    w = np.stack([a01 * a[2], a[1] * a[2], a[0] * a[2], a01])
-    w *= _CORNER_SIGN  # (4, 8, N): the corner weights and their derivatives in f_x, f_y, f_z
-    val = np.einsum("ajn,jnc->acn", w, corner)  # (4, 4, N): (value, d/df_xyz) of (distance, gradient)
-    out = u - uc
-    out_len = np.sqrt((out * out).sum(0))
-    d = val[0, 0] + out_len * grid["spacing"]
-    gnorm = np.sqrt((val[0, 1:] * val[0, 1:]).sum(0)) + 1e-9
-    n = val[0, 1:] / gnorm
-    jac = val[1:] * ((u == uc) / grid["spacing"])[:, None]  # (3, 4, N): d(distance, gradient)/dp
-    return d, n, (jac, out / (out_len + 1e-12), n, gnorm)
+    N = p.shape[1]
+    d, n, gnorm = np.empty(N), np.empty((3, N)), np.empty(N)
+    jac, out_dir = np.empty((3, 4, N)), np.empty((3, N))  # d(distance, gradient)/dp; direction out of the grid
+    f, out, val = np.empty(3), np.empty(3), np.empty((4, 4))
+    for i in range(N):
+        base = 0
+        for a in range(3):
+            if not np.isfinite(p[a, i]):
+                raise FloatingPointError("SDF lookup: a hand point's position is not finite (the simulation diverged)")
+            u = (p[a, i] - grid.origin[a]) / grid.spacing
+            uc = min(max(u, 0.0), grid.hi[a])
+            i0 = min(np.floor(uc), grid.hi[a] - 1.0)
+            f[a], out[a] = uc - i0, u - uc
+            base += int(i0) * grid.strides[a]
+        val[:] = 0.0  # (value, d/df_x, d/df_y, d/df_z) of each channel (distance, gradient x y z)
+        for j in range(8):
+            bx, by, bz = j >> 2, (j >> 1) & 1, j & 1
+            wx, wy, wz = (f[0] if bx else 1 - f[0]), (f[1] if by else 1 - f[1]), (f[2] if bz else 1 - f[2])
+            row = base + bx * grid.strides[0] + by * grid.strides[1] + bz * grid.strides[2]
+            w0, w1, w2, w3 = wx * wy * wz, (2 * bx - 1) * wy * wz, wx * (2 * by - 1) * wz, wx * wy * (2 * bz - 1)
+            for ch in range(4):
+                t = grid.table[row, ch]
+                val[0, ch] += w0 * t
+                val[1, ch] += w1 * t
+                val[2, ch] += w2 * t
+                val[3, ch] += w3 * t
+        out_len = np.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
+        d[i] = val[0, 0] + out_len * grid.spacing
+        gnorm[i] = np.sqrt(val[0, 1] ** 2 + val[0, 2] ** 2 + val[0, 3] ** 2) + 1e-9
+        for a in range(3):
+            n[a, i] = val[0, 1 + a] / gnorm[i]
+            out_dir[a, i] = out[a] / (out_len + 1e-12)
+            inside = 1.0 / grid.spacing if out[a] == 0.0 else 0.0  # clamped beyond the grid: no gradient
+            for ch in range(4):
+                jac[a, ch, i] = val[1 + a, ch] * inside
+    return d, n, (jac, out_dir, n, gnorm)
 
 
+@_JIT
 def _sdf_vjp(saved: tuple, gd: np.ndarray, gn: np.ndarray) -> np.ndarray:
     jac, out_dir, n, gnorm = saved
-    gval = np.concatenate([gd[None], (gn - n * (n * gn).sum(0)) / gnorm])
-    return (jac * gval).sum(1) + gd * out_dir
+    gp = np.empty((3, gd.shape[0]))
+    for i in range(gd.shape[0]):
+        ngn = n[0, i] * gn[0, i] + n[1, i] * gn[1, i] + n[2, i] * gn[2, i]
+        for a in range(3):
+            acc = jac[a, 0, i] * gd[i] + gd[i] * out_dir[a, i]
+            for ch in range(3):
+                acc += jac[a, 1 + ch, i] * (gn[ch, i] - n[ch, i] * ngn) / gnorm[i]
+            gp[a, i] = acc
+    return gp
 
 
 class _SDFLookup(torch.autograd.Function):
@@ -2204,74 +2277,75 @@ class _SDFLookup(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_d, grad_n):
-        gp = _sdf_vjp(ctx.saved, grad_d.numpy(), np.ascontiguousarray(grad_n.numpy().T))
+        gp = _sdf_vjp(ctx.saved, np.ascontiguousarray(grad_d.numpy()), np.ascontiguousarray(grad_n.numpy().T))
         return torch.from_numpy(gp.T), None
 
 
-def _substep(c: dict, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
+@_JIT
+def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     """One substep (QuasiSim.step): state x (3,), q (4,), vw (6,), s (3, N), sig (N,); hand (3, P) the hand points at
     the end of the substep, vo (3, N) their velocity (zero for the table points), S = (mass, inertia_diag (3,),
-    lin_damping, ang_damping), wrench (6,) or None. Returns the new state and what _substep_vjp needs."""
-    dt = c["dt"]
+    lin_damping, ang_damping), wrench (6,). Returns the new state and what _substep_vjp needs."""
+    dt = c.dt
     mass, inertia, lin_damping, ang_damping = S
-    R = (np.outer(q, q).reshape(16) @ _Q2R.T).reshape(3, 3)
+    R = (_Q2R @ np.outer(q, q).reshape(16)).reshape(3, 3)
     r_h = hand - x[:, None]
-    d_h, n_h, sdf = _sdf_eval(c["grid"], R.T @ r_h + c["com"])
-    r_t = R @ c["obj"]
-    r = np.concatenate([r_h, r_t], 1)
-    u = np.concatenate([R @ -n_h, c["up"]], 1)  # direction of the push on the object
-    d_t = r_t[2] + (x[2] - c["table_z"]) if c["table_z"] is not None else c["far"]
-    bpen = c["bdc"] - c["beta"] * np.concatenate([d_h, d_t])
+    d_h, n_h, sdf = _sdf_eval(c.grid, R.T @ r_h + c.com)
+    r_t = R @ c.obj
+    r = np.concatenate((r_h, r_t), axis=1)
+    u = np.concatenate((R @ -n_h, c.up), axis=1)  # direction of the push on the object
+    d_t = r_t[2] + (x[2] - c.table_z) if c.has_table else c.far
+    bpen = c.bdc - c.beta * np.concatenate((d_h, d_t))
     linear = bpen > 20  # torch's softplus threshold, kept so that results match the torch version's
     ez = np.exp(np.minimum(bpen, 20.0))
-    sp = np.where(linear, bpen, np.log1p(ez)) / c["beta"]
-    act = scipy.special.expit(bpen)
-    vn_o = (vo * u).sum(0)
-    su = (s * u).sum(0)
+    sp = np.where(linear, bpen, np.log1p(ez)) / c.beta
+    act = 1.0 / (1.0 + np.exp(-bpen))
+    vn_o = np.sum(vo * u, axis=0)
+    su = np.sum(s * u, axis=0)
     s_t = s - su * u
-    kfe = sig * c["k_f"] * act
-    e_n = c["k_n"] * sp + c["k_d"] * act * vn_o
+    kfe = sig * c.k_f * act
+    e_n = c.k_n * sp + c.k_d * act * vn_o
     z = s_t - dt * (vo - vn_o * u)
     f0 = u * e_n - kfe * z
     b = dt * kfe
     # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]
-    uj = np.concatenate([u, _cross(r, u)])  # J_i^T u_i
-    cc = c["kdt"] * act - b
+    uj = np.concatenate((u, _cross(r, u)))  # J_i^T u_i
+    cc = c.kdt * act - b
     rb = r * b
-    skew_br = _skew(rb.sum(1))
+    skew_br = _skew(np.sum(rb, axis=1))
     iw = (R * inertia) @ R.T
     lhs = (uj * cc) @ uj.T
-    lhs[:3, :3] += np.diag(np.full(3, b.sum() + lin_damping))
+    lhs[:3, :3] += np.eye(3) * (b.sum() + lin_damping)
     lhs[:3, 3:] -= skew_br
     lhs[3:, :3] += skew_br
-    lhs[3:, 3:] += np.diag(np.full(3, (rb * r).sum() + ang_damping)) - rb @ r.T
+    lhs[3:, 3:] += np.eye(3) * ((rb * r).sum() + ang_damping) - rb @ r.T
     m6 = np.zeros((6, 6))
-    m6[:3, :3] = np.diag(np.full(3, mass))
+    m6[:3, :3] = np.eye(3) * mass
     m6[3:, 3:] = iw
     lhs = m6 + dt * lhs
-    w = vw[3:]
-    wb = R.T @ w
+    wb = R.T @ vw[3:]
     Lb1, gyro = _free_rotation(inertia * wb, inertia, dt)  # momentum after the torque-free rotation (body frame)
-    rhs = np.concatenate([mass * vw[:3], R @ Lb1]) + dt * np.concatenate([f0.sum(1), _cross(r, f0).sum(1)])
-    rhs[2] -= dt * c["gravity"] * mass
-    if wrench is not None:
-        rhs = rhs + dt * wrench
+    rhs = np.concatenate((mass * vw[:3], R @ Lb1)) + dt * np.concatenate((np.sum(f0, axis=1),
+                                                                          np.sum(_cross(r, f0), axis=1)))
+    rhs[2] -= dt * c.gravity * mass
+    rhs += dt * wrench
     vw1 = np.linalg.solve(lhs, rhs)
     w1 = vw1[3:]
     vpt = vw1[:3, None] + _skew(w1) @ r
     vrel = vpt - vo
-    vrel_n = (vrel * u).sum(0)
+    vrel_n = np.sum(vrel * u, axis=0)
     y = s_t + dt * (vrel - vrel_n * u)
     s1 = act * y
-    pn = (vpt * u).sum(0)
-    fn_pre = c["k_n"] * (sp - dt * act * pn) - c["k_d"] * act * vrel_n
-    s1n = np.sqrt((s1 * s1).sum(0))
-    ft = c["k_f"] * s1n
-    lim = c["mu"] * np.maximum(fn_pre, 0.0) + 1e-12
+    pn = np.sum(vpt * u, axis=0)
+    fn_pre = c.k_n * (sp - dt * act * pn) - c.k_d * act * vrel_n
+    s1n = np.sqrt(np.sum(s1 * s1, axis=0))
+    ft = c.k_f * s1n
+    lim = c.mu * np.maximum(fn_pre, 0.0) + 1e-12
     th = np.tanh(ft / lim)
     ratio = lim * th / (ft + 1e-12)
-    q1 = q + (0.5 * dt) * np.concatenate([[-(w1 @ q[1:])], q[0] * w1 + _cross(w1, q[1:])])
-    nq1 = np.sqrt(q1 @ q1)
+    qv = q[1:]
+    q1 = q + (0.5 * dt) * np.concatenate((np.array([-np.sum(w1 * qv)]), q[0] * w1 + _cross(w1, qv)))
+    nq1 = np.sqrt(np.sum(q1 * q1))
     qn = q1 / nq1
     saved = (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
              Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
@@ -2279,93 +2353,128 @@ def _substep(c: dict, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     return (x + dt * vw1[:3], qn, vw1, s1 * ratio, ratio), saved
 
 
-def _substep_vjp(c: dict, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tuple:
+@_JIT
+def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tuple:
     """Adjoint of _substep: gradients of its outputs -> gradients of (x, q, vw, s, sig, hand, vo, S, wrench)."""
     (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
      Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
      sig) = saved
-    dt, P, k_n, k_d, k_f = c["dt"], r_h.shape[1], c["k_n"], c["k_d"], c["k_f"]
+    dt, P, k_n, k_d, k_f = c.dt, r_h.shape[1], c.k_n, c.k_d, c.k_f
     w1 = vw1[3:]
     # friction limit: s_out = s1 ratio, sig_out = ratio = lim tanh(ft / lim) / (ft + eps)
     gs1 = gs_out * ratio
-    g_over = ((gs_out * s1).sum(0) + gsig_out) / (ft + 1e-12)
+    g_over = (np.sum(gs_out * s1, axis=0) + gsig_out) / (ft + 1e-12)
     sech2 = 1 - th * th
     gft = g_over * (sech2 - ratio)
     gs1 += (gft * k_f / np.where(s1n > 0, s1n, np.inf)) * s1
-    gfn = g_over * (th - ft / lim * sech2) * c["mu"] * (fn_pre > 0)
+    gfn = g_over * (th - ft / lim * sech2) * c.mu * (fn_pre > 0)
     gsp = k_n * gfn
-    gact = -(k_n * dt * pn + k_d * vrel_n) * gfn + (gs1 * y).sum(0)
+    gact = -(k_n * dt * pn + k_d * vrel_n) * gfn + np.sum(gs1 * y, axis=0)
     gy = act * gs1
-    gvrel_n = -k_d * act * gfn - dt * (gy * u).sum(0)
+    gvrel_n = -k_d * act * gfn - dt * np.sum(gy * u, axis=0)
     gpn = -k_n * dt * act * gfn
     gvrel = dt * gy + gvrel_n * u
     gu = gvrel_n * vrel + gpn * vpt - dt * vrel_n * gy
     gvpt = gpn * u + gvrel
     gvo = -gvrel
     # q_out = q1 / |q1|, q1 = q + dt/2 [0, w1] (x) q
-    gq1 = (gqn - qn * (qn @ gqn)) / nq1
+    gq1 = (gqn - qn * np.sum(qn * gqn)) / nq1
     g0, gv = 0.5 * dt * gq1[0], 0.5 * dt * gq1[1:]
-    gq = gq1 + np.concatenate([[gv @ w1], _cross(gv, w1) - g0 * w1])
-    gvw1 = gvw1 + np.concatenate([gvpt.sum(1) + dt * gx1, _cross(r, gvpt).sum(1) - g0 * q[1:] + q[0] * gv
-                                  + _cross(q[1:], gv)])
+    qv = q[1:]
+    gq = gq1 + np.concatenate((np.array([np.sum(gv * w1)]), _cross(gv, w1) - g0 * w1))
+    gvw1 = gvw1 + np.concatenate((np.sum(gvpt, axis=1) + dt * gx1,
+                                  np.sum(_cross(r, gvpt), axis=1) - g0 * qv + q[0] * gv + _cross(qv, gv)))
     gr = _skew(w1).T @ gvpt
     # the implicit solve: lhs vw1 = rhs = (m v, R L1) + dt (sum_i J_i^T f0_i + gravity + wrench), L1 the momentum
     # after the torque-free rotation of L0 = I R^T w
-    grhs = np.linalg.solve(lhs.T, gvw1)
+    grhs = np.linalg.solve(np.ascontiguousarray(lhs.T), gvw1)
     glhs = -np.outer(grhs, vw1)
     h = dt * grhs
-    gf0 = h[:3, None] + _skew(h[3:]) @ r
-    gr += _skew(h[3:]).T @ f0
-    giw = glhs[3:, 3:]
-    gmass = np.trace(glhs[:3, :3]) + grhs[:3] @ vw[:3] - c["gravity"] * h[2]
+    skew_h = _skew(h[3:])
+    gf0 = h[:3, None] + skew_h @ r
+    gr += skew_h.T @ f0
+    giw = np.ascontiguousarray(glhs[3:, 3:])
+    gmass = np.trace(glhs[:3, :3]) + np.sum(grhs[:3] * vw[:3]) - c.gravity * h[2]
     gL0, g_inertia = _free_rotation_vjp(gyro, inertia, dt, R.T @ grhs[3:])
     gwb = inertia * gL0
     g_inertia += gL0 * wb
-    gvw = np.concatenate([mass * grhs[:3], R @ gwb])
+    gvw = np.concatenate((mass * grhs[:3], R @ gwb))
     gR_rot = np.outer(grhs[3:], Lb1) + np.outer(vw[3:], gwb)
     ga = dt * glhs
-    gcc = ((ga @ uj) * uj).sum(0)
+    gcc = np.sum((ga @ uj) * uj, axis=0)
     guj = (ga + ga.T) @ (uj * cc)
     gu += guj[:3] + _cross(guj[3:], r)
     gr += _cross(u, guj[3:])
-    gact += c["kdt"] * gcc
-    g22 = ga[3:, 3:]
+    gact += c.kdt * gcc
+    g22 = np.ascontiguousarray(ga[3:, 3:])
     dg = ga[3:, :3] - ga[:3, 3:]
     axial = np.array([dg[2, 1] - dg[1, 2], dg[0, 2] - dg[2, 0], dg[1, 0] - dg[0, 1]])
     tr22 = np.trace(g22)
     g22r = g22 @ r
-    gb = np.trace(ga[:3, :3]) + axial @ r + tr22 * (r * r).sum(0) - (r * g22r).sum(0) - gcc
+    gb = np.trace(ga[:3, :3]) + axial @ r + tr22 * np.sum(r * r, axis=0) - np.sum(r * g22r, axis=0) - gcc
     gr += b * (axial[:, None] + 2 * tr22 * r - g22r - g22.T @ r)
     # f0 = u e_n - kfe z, b = dt kfe
     gu += gf0 * e_n
-    ge = (gf0 * u).sum(0)
-    gkfe = dt * gb - (gf0 * z).sum(0)
+    ge = np.sum(gf0 * u, axis=0)
+    gkfe = dt * gb - np.sum(gf0 * z, axis=0)
     gz = -kfe * gf0
     gsp += k_n * ge
     gact += k_d * vn_o * ge + gkfe * sig * k_f
-    gvn_o = k_d * act * ge + dt * (gz * u).sum(0)
+    gvn_o = k_d * act * ge + dt * np.sum(gz * u, axis=0)
     gs_t = gy + gz
     gvo += gvn_o * u - dt * gz
-    gsu = -(gs_t * u).sum(0)
+    gsu = -np.sum(gs_t * u, axis=0)
     gu += gsu * s - su * gs_t + dt * vn_o * gz + gvn_o * vo
     gs = gs_t + gsu * u
     gsig = gkfe * k_f * act
-    gd = -(gsp * np.where(linear, 1.0, ez / (ez + 1)) + c["beta"] * gact * act * (1 - act))
+    gd = -(gsp * np.where(linear, 1.0, ez / (ez + 1)) + c.beta * gact * act * (1 - act))
     # u = [-R n_h, up], r = [r_h, R obj], distance = [sdf(R^T r_h + com), table gap]
-    gu_h = gu[:, :P]
+    gu_h = np.ascontiguousarray(gu[:, :P])
     gx = gx1.copy()
-    gr_t = gr[:, P:]
-    if c["table_z"] is not None:
+    gr_t = np.ascontiguousarray(gr[:, P:])
+    if c.has_table:
         gr_t[2] += gd[P:]
         gx[2] += gd[P:].sum()
     gloc = _sdf_vjp(sdf, gd[:P], R.T @ -gu_h)
     gr_h = gr[:, :P] + R @ gloc
-    gx -= gr_h.sum(1)
-    gR = r_h @ gloc.T + gr_t @ c["obj"].T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia + gR_rot
+    gx -= np.sum(gr_h, axis=1)
+    gR = r_h @ gloc.T + gr_t @ c.obj.T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia + gR_rot
     mq = (gR.reshape(9) @ _Q2R).reshape(4, 4)
     gq += (mq + mq.T) @ q
-    gS = (gmass, (R * (giw @ R)).sum(0) + g_inertia, np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
+    gS = (gmass, np.sum(R * (giw @ R), axis=0) + g_inertia, np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
     return gx, gq, gvw, gs, gsig, gr_h, gvo, gS, h
+
+
+@_JIT
+def _frame(c: Contacts, x, q, vw, s, sig, h0, h1, S: tuple, wrench) -> tuple:
+    """QuasiSim.step's substeps, hand points (3, P) moving linearly from h0 to h1: the new state, and per substep
+    what _substep_vjp needs."""
+    vo = np.concatenate(((h1 - h0) * c.fps, c.zeros), axis=1)
+    saved = List()
+    n = c.substeps
+    for k in range(n):
+        hand = h1 if k == n - 1 else h0 + (h1 - h0) * ((k + 1) / n)
+        (x, q, vw, s, sig), sv = _substep(c, x, q, vw, s, sig, hand, vo, S, wrench)
+        saved.append(sv)
+    return (x, q, vw, s, sig), saved
+
+
+@_JIT
+def _frame_vjp(c: Contacts, saved, gx, gq, gvw, gs, gsig) -> tuple:
+    """Adjoint of _frame: gradients of the state out -> of (state in, h0, h1, S, wrench)."""
+    n, P = c.substeps, c.k_n.shape[0] - c.obj.shape[1]
+    gh0, gh1, gvo, gwr = np.zeros((3, P)), np.zeros((3, P)), np.zeros((3, c.k_n.shape[0])), np.zeros(6)
+    gmass, ginertia, glin, gang = 0.0, np.zeros(3), 0.0, 0.0
+    for k in range(n - 1, -1, -1):
+        gx, gq, gvw, gs, gsig, ghand, gvo_k, gS, gwr_k = _substep_vjp(c, saved[k], gx, gq, gvw, gs, gsig)
+        alpha = (k + 1) / n
+        gh0 += (1 - alpha) * ghand
+        gh1 += alpha * ghand
+        gvo += gvo_k
+        gwr += gwr_k
+        gmass, ginertia, glin, gang = gmass + gS[0], ginertia + gS[1], glin + gS[2], gang + gS[3]
+    gv_hand = c.fps * gvo[:, :P]
+    return (gx, gq, gvw, gs, gsig), gh0 - gv_hand, gh1 + gv_hand, (gmass, ginertia, glin, gang), gwr
 
 
 class _Frame(torch.autograd.Function):
@@ -2373,37 +2482,23 @@ class _Frame(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, c, x, q, vw, s, sig, h0, h1, mass, inertia, lin_damping, ang_damping, wrench):
-        h0, h1 = (np.ascontiguousarray(h.detach().numpy().T) for h in (h0, h1))
-        vo = np.concatenate([(h1 - h0) * c["fps"], c["zeros"]], 1)
-        S = (mass.item(), inertia.detach().numpy(), lin_damping.item(), ang_damping.item())
-        state = (x.detach().numpy(), q.detach().numpy(), vw.detach().numpy(),
-                 np.ascontiguousarray(s.detach().numpy().T), sig.detach().numpy())
-        wr = None if wrench is None else wrench.detach().numpy()
-        ctx.c, ctx.saved, ctx.has_wrench, n = c, [], wrench is not None, c["substeps"]
-        for k in range(n):
-            state, saved = _substep(c, *state, h1 if k == n - 1 else h0 + (h1 - h0) * ((k + 1) / n), vo, S, wr)
-            ctx.saved.append(saved)
-        x, q, vw, s, sig = state
-        return torch.from_numpy(x), torch.from_numpy(q), torch.from_numpy(vw), torch.from_numpy(s.T), \
-            torch.from_numpy(sig)
+        arr = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
+        S = (mass.item(), arr(inertia), lin_damping.item(), ang_damping.item())
+        state, ctx.saved = _frame(c, arr(x), arr(q), arr(vw), arr(s.T), arr(sig), arr(h0.T), arr(h1.T), S,
+                                  np.zeros(6) if wrench is None else arr(wrench))
+        ctx.c, ctx.has_wrench = c, wrench is not None
+        x, q, vw, s, sig = (torch.from_numpy(a) for a in state)
+        return x, q, vw, s.T, sig
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gx, gq, gvw, gs, gsig):
-        c, n = ctx.c, ctx.c["substeps"]
-        g = (gx.numpy(), gq.numpy(), gvw.numpy(), np.ascontiguousarray(gs.numpy().T), gsig.numpy())
-        gh0 = gh1 = gvo = gwr = 0.0
-        gS = (0.0,) * 4
-        for k in reversed(range(n)):
-            *g, ghand, gvo_k, gS_k, gwr_k = _substep_vjp(c, ctx.saved[k], *g)
-            alpha = (k + 1) / n
-            gh0, gh1, gvo, gwr = gh0 + (1 - alpha) * ghand, gh1 + alpha * ghand, gvo + gvo_k, gwr + gwr_k
-            gS = tuple(a + b for a, b in zip(gS, gS_k, strict=True))
-        gv_hand = c["fps"] * gvo[:, :ghand.shape[1]]
+        arr = lambda t: np.ascontiguousarray(t.numpy())  # noqa: E731
+        g, gh0, gh1, gS, gwr = _frame_vjp(ctx.c, ctx.saved, arr(gx), arr(gq), arr(gvw), arr(gs.T), arr(gsig))
         gx, gq, gvw, gs, gsig = (torch.from_numpy(a) for a in g)
         gS = (torch.as_tensor(a, dtype=torch.float64) for a in gS)
-        return (None, gx, gq, gvw, gs.T, gsig, torch.from_numpy((gh0 - gv_hand).T), torch.from_numpy((gh1 + gv_hand).T),
-                *gS, torch.from_numpy(gwr) if ctx.has_wrench else None)
+        return (None, gx, gq, gvw, gs.T, gsig, torch.from_numpy(gh0.T), torch.from_numpy(gh1.T), *gS,
+                torch.from_numpy(gwr) if ctx.has_wrench else None)
 
 
 class QuasiSim(torch.nn.Module):
@@ -2432,10 +2527,10 @@ class QuasiSim(torch.nn.Module):
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
         self._grid = sdf_grid(self.sdf)
-        self.register_buffer("sdf_table", torch.from_numpy(self._grid["table"]))
+        self.register_buffer("sdf_table", torch.from_numpy(self._grid.table))
         self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=f64))
-        self.register_buffer("sdf_hi", torch.tensor(self._grid["hi"][:, 0], dtype=f64))
-        self.register_buffer("sdf_strides", torch.tensor(self._grid["strides"].astype(np.int64)))
+        self.register_buffer("sdf_hi", torch.tensor(self._grid.hi, dtype=f64))
+        self.register_buffer("sdf_strides", torch.tensor(self._grid.strides))
         self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=f64))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
@@ -2505,26 +2600,28 @@ class QuasiSim(torch.nn.Module):
         """Mesh-frame pose (pos, quat) of a state (or of stacked states)."""
         return state["x"] - quat_to_mat(state["q"]) @ self.com_local, state["q"]
 
-    def _point_params(self, row: dict, num_points: int, share: int, table_keep: torch.Tensor | None = None) -> dict:
+    def _point_params(self, row: dict, num_points: int, share: int, table_keep: torch.Tensor | None = None
+                      ) -> Contacts:
         """What step() needs besides the state, for P hand points then the kept table points (all hull points by
-        default): per contact d_c, k_n, k_d, k_f, mu and the softplus sharpness beta, the hand's stiffness shared out
-        1/share, the table's 1/(number of hull points); the object's points, the SDF grid, the step's constants."""
+        default): per contact k_n, k_d, k_f, mu and the softplus sharpness beta (and d_c), the hand's stiffness shared
+        out 1/share, the table's 1/(number of hull points); the object's points, the SDF grid, the step's constants."""
         obj = self.object_points if table_keep is None else self.object_points[table_keep]
         n_all, n_o = len(self.object_points), len(obj)
         tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
         up = np.zeros((3, n_o))
         up[2] = 1.0
-        out = dict(obj=np.ascontiguousarray(obj.numpy().T), up=up, far=np.ones(n_o), zeros=np.zeros((3, n_o)),
-                   com=self.com_local.numpy()[:, None], grid=self._grid, dt=self.dt, fps=self.fps,
-                   substeps=self.substeps, gravity=self.gravity, table_z=self.table_z)
+        per = {}
         for name in ("d_c", "k_n", "k_d", "k_f", "mu"):
             hand = row[name] / share if name.startswith("k") else row[name]
             table = (tab[name] / n_all if name.startswith("k") else tab[name]) if name != "d_c" else 0.0
-            out[name] = np.concatenate([np.full(num_points, float(hand)), np.full(n_o, float(table))])
-        out["beta"] = np.concatenate([np.full(num_points, self.beta), np.full(n_o, 1e5)])
-        out["bdc"] = out["beta"] * out["d_c"]
-        out["kdt"] = self.dt * out["k_n"] + out["k_d"]
-        return out
+            per[name] = np.concatenate([np.full(num_points, float(hand)), np.full(n_o, float(table))])
+        beta = np.concatenate([np.full(num_points, self.beta), np.full(n_o, 1e5)])
+        return Contacts(grid=self._grid, obj=np.ascontiguousarray(obj.numpy().T), up=up, far=np.ones(n_o),
+                        zeros=np.zeros((3, n_o)), com=np.ascontiguousarray(self.com_local.numpy()[:, None]),
+                        dt=self.dt, fps=self.fps, substeps=self.substeps, gravity=self.gravity,
+                        has_table=self.table_z is not None, table_z=float(self.table_z or 0.0), k_n=per["k_n"],
+                        k_d=per["k_d"], k_f=per["k_f"], mu=per["mu"], beta=beta, bdc=beta * per["d_c"],
+                        kdt=self.dt * per["k_n"] + per["k_d"])
 
     def step(self, state: dict, h0: torch.Tensor, h1: torch.Tensor, params: dict, S: dict,
              wrench: torch.Tensor | None = None) -> dict:
@@ -2599,7 +2696,7 @@ class QuasiSim(torch.nn.Module):
         T, P = hand_points.shape[:2]
         params = self._point_params(row, P, share, table_keep)
         S = self.S()
-        state = self.init_state(pos0, quat0, vel0, angvel0, P, params["obj"].shape[1])
+        state = self.init_state(pos0, quat0, vel0, angvel0, P, params.obj.shape[1])
         frames = hand_points.unbind(0)  # one autograd node for all frames' slices
         xs, qs = [state["x"]], [state["q"]]
         for t in range(T - 1):
@@ -3139,4 +3236,8 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    # run as the imported module, not as __main__: numba's on-disk cache finds the compiled simulator by its argument
+    # types, and a __main__ module's NamedTuples are new types in every process (each run would recompile, ~1 min)
+    import quasisim_transfer
+
+    quasisim_transfer.main(tyro.cli(quasisim_transfer.Args))
