@@ -2507,7 +2507,7 @@ class QuasiSim(torch.nn.Module):
     Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
     mass), lin_damping [N s/m], ang_damping [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
     internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
-    float64 throughout (the inner loop is numpy float64).
+    float64 throughout (the inner loop is numba-compiled float64).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,

@@ -2,15 +2,16 @@
 # Speed of the quasi-physical simulator (issue 4). Prints ratios measured side by side in one process (the machine
 # is shared: absolute times move with its load, which is printed too).
 #  1. forward + backward of one 60-frame rollout, 1,000 Shadow surface points, the stiffest curriculum row, one
-#     thread: the default (contact culling) vs. every point simulated, and vs. the simulator of commit $REF (the
-#     torch-autograd one before issue 4, loaded from git; REF= skips it); FK of the hand included; profile to stderr.
+#     thread: the default (contact culling) vs. every point simulated, and vs. the simulator of commit $REF, loaded
+#     from git (default 7f405b6: the same maths in interpreted numpy, before numba; e50c42c: the torch-autograd one
+#     before issue 4; REF= skips it); FK of the hand included; profile to stderr.
 #  2. (FULL=1) stages 1-2 of a 60-frame clip on 2 threads, the default Args: wall-clock from the run's JSON.
 # Usage: sweeps/bench_quasisim.sh            FULL=1 sweeps/bench_quasisim.sh            REF= sweeps/bench_quasisim.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEMO=${DEMO:-../shared/data/dexmv_relocate_mustard}
 FRAMES=${FRAMES:-50:110}
-REF=${REF-e50c42c}
+REF=${REF-7f405b6}
 mkdir -p runs/bench_quasisim
 if [[ -n "$REF" ]]; then git show "$REF:quasisim_transfer.py" > runs/bench_quasisim/quasisim_ref.py; fi
 python - "$DEMO" "$FRAMES" "$REF" <<'PY' | tee runs/bench_quasisim/rollout.json
