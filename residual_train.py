@@ -135,6 +135,11 @@ class Args:
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
     many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
     roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not"""
+    val_rollouts: int = 3
+    """buffer trajectories (the newest) held out for the world-model fit's early stopping: the networks keep the
+    state with the lowest loss on them. Measured on the 8 real-clip rows x seeds 0, 1 (session 6 note): 1 (the old
+    default) mean held-out cut rot / trans 14 / 7 % and 34 / 27 %, worst row -34 / -97 % (one trajectory is a noisy
+    judge); 3: 32 / 30 % and 30 / 35 %, worst -18 / 1 %; stage 3 ~10 % longer"""
     grad_norm: str = "unit"
     """per-window gradient normalisation of the world-model fit: unit (norm 1 for every window) | clip (norm <= 1)"""
     lr: float = 3e-3
@@ -1354,26 +1359,28 @@ def normalise_grads(params: list, how: str) -> float:
 
 
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
-                    val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit") -> dict:
+                    val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit",
+                    val_rollouts: int = 1) -> dict:
     """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (window_loss,
     teacher forcing every reset_every frames; gradients normalised per window, normalise_grads), with early
-    stopping: the last buffer trajectory is held out (when there are several) and the networks keep the state with
-    the lowest loss on its val_length-frame windows (free rollouts, as the held-out evaluation), checked every
-    val_every steps. Single random windows say nothing about progress (the analytic simulator's own loss ranges
-    over 0..400 between windows), and the fit can make held-out transitions worse, so the kept state starts as the
-    one it was given: never worse on the held-out trajectory than before this fit.
+    stopping: the newest val_rollouts buffer trajectories are held out (while others remain to train on) and the
+    networks keep the state with the lowest loss on their val_length-frame windows (free rollouts, as the held-out
+    evaluation), checked every val_every steps. Single random windows say nothing about progress (the analytic
+    simulator's own loss ranges over 0..400 between windows), and the fit can make held-out transitions worse, so
+    the kept state starts as the one it was given: never worse on the held-out trajectories than before this fit.
     Returns that held-out loss before ("first") and at the kept state ("last")."""
-    held = len(buf.states) > 1
-    train = [w for w in buf.windows(length) if not held or w[0] < len(buf.states) - 1]
-    val_states = buf.states[-1]
+    n_val = min(val_rollouts, len(buf.states) - 1)
+    first_val = len(buf.states) - max(n_val, 1)
+    train = [w for w in buf.windows(length) if not n_val or w[0] < first_val]
     val_len = min(val_length, len(buf.ctrls[-1]))
-    val_starts = range(0, len(buf.ctrls[-1]) - val_len + 1, max(1, val_len // 2))
+    val = [(buf.states[i], t) for i in range(first_val, len(buf.states))
+           for t in range(0, len(buf.ctrls[i]) - val_len + 1, max(1, val_len // 2))]
     params = [p for g in opt.param_groups for p in g["params"]]
 
     def val_loss():
         with torch.no_grad():
             try:
-                return float(np.mean([world_model_loss(st, val_states, t, val_len)[0].item() for t in val_starts]))
+                return float(np.mean([world_model_loss(st, states, t, val_len)[0].item() for states, t in val]))
             except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
                 return float("inf")
 
@@ -1661,7 +1668,8 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
                         pos=obj_pos, quat=obj_quat)
         t, c = clock("collect", t, c)
         fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps,
-                              args.eval_length, reset_every=args.reset_every, grad_norm=args.grad_norm)
+                              args.eval_length, reset_every=args.reset_every, grad_norm=args.grad_norm,
+                              val_rollouts=args.val_rollouts)
         t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
         t, c = clock("fit_control", t, c)

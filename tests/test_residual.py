@@ -328,10 +328,11 @@ def test_residual_fit_reduces_world_model_loss(hand):
     assert loss() < 0.97 * before  # measured: 6.29 -> 5.96 (lr 3e-2: 6.17)
 
 
-def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectory(hand):
-    """With several buffer trajectories the last is held out: the fit must lower the loss on it (measured, teacher
-    forcing every frame: 1.321 -> 0.973; free 5-frame rollouts make no progress here) and leave the networks in the
-    state it reports, never one worse than where it started."""
+@pytest.mark.parametrize("val_rollouts", [1, 2])
+def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectories(hand, val_rollouts):
+    """With several buffer trajectories the newest val_rollouts are held out: the fit must lower the loss on them
+    (measured, teacher forcing every frame, 1 held out: 1.321 -> 0.973; free 5-frame rollouts make no progress here)
+    and leave the networks in the state it reports, never one worse than where it started."""
     torch.manual_seed(0)
     tr, st, _ = push_stage3(hand)
     ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))[:, :5]
@@ -339,9 +340,9 @@ def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectory(hand):
     buf.add(rt.collect(st.sim, ctrls), ctrls)
     opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=3e-2)
     fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None),
-                             0, val_length=5, val_every=5, reset_every=1)
+                             0, val_length=5, val_every=5, reset_every=1, val_rollouts=val_rollouts)
     with torch.no_grad():
-        held = float(rt.world_model_loss(st, buf.states[-1], 0, 5)[0])
+        held = np.mean([float(rt.world_model_loss(st, s, 0, 5)[0]) for s in buf.states[-val_rollouts:]])
     assert held == pytest.approx(fit["last"], rel=1e-9)
     assert fit["last"] < 0.97 * fit["first"] and fit["kept_step"] > 0
 
