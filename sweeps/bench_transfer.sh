@@ -14,8 +14,9 @@
 #   bash sweeps/bench_transfer.sh aggregate             table from the run folders -> runs/bench_transfer.{md,json,png}
 # Env: CLIPS (real | synthetic | all, default all), HANDS (default "shadow eyesight"), SIMS (default
 #      "mujoco pybullet"), MUJOCO_PLANNERS (default "sampling gradient"), PYBULLET_PLANNERS (default "gradient"),
-#      MPC_SEEDS (default "0"; several, e.g. "0 1 2": one MPC run per seed, named __seedK for K > 0, and the
-#      table averages them per clip with their spread: one seed's DexMV rotation error ranged 7.9-29 deg),
+#      MPC_SEEDS (default "0"; several, e.g. "0 1 2": one MPC run per seed (open-loop once), named __seedK for
+#      K > 0, and the table averages them per clip with their spread: one seed's DexMV rotation error ranged 7.9-29
+#      deg),
 #      PREFIX (run-name prefix, default bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -56,7 +57,9 @@ run_job() {
     planners="$MUJOCO_PLANNERS"
     [[ "$sim" == pybullet ]] && planners="$PYBULLET_PLANNERS"
     for planner in $planners; do
-      for seed in "${MPC_SEEDS[@]}"; do
+      seeds=("${MPC_SEEDS[@]}")
+      [[ "$planner" == open-loop ]] && seeds=(0)  # a replay draws nothing: b14 ran it 3x to identical figures
+      for seed in "${seeds[@]}"; do
         local tag=""
         [[ "$seed" != 0 ]] && tag="__seed${seed}"
         python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
