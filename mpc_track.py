@@ -181,7 +181,7 @@ class Reference:
     keypoints: np.ndarray  # (T, K, 3) human keypoints matched to the robot's keypoint sites
     tips: np.ndarray  # (F,) which keypoint sites are fingertips
     touch: np.ndarray  # (T, F) the matching human fingertip touches the object in the demo
-    sdf: dict  # the object's signed distance grid (quasisim_transfer.sdf_grid)
+    sdf: qt.SDFGrid  # the object's signed distance grid
 
     @classmethod
     def from_demo(cls, demo: Demo, hand, contact_dist: float) -> Reference:
@@ -193,7 +193,7 @@ class Reference:
         return cls(pos, quat, kp, tips, touch, sdf)
 
 
-def surface_distance(grid: dict, points: np.ndarray, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.ndarray:
+def surface_distance(grid: qt.SDFGrid, points: np.ndarray, obj_pos: np.ndarray, obj_quat: np.ndarray) -> np.ndarray:
     """Signed distance (m) of world points (..., P, 3) to the object at poses (..., 3), (..., 4)."""
     local = np.einsum("...pi,...ij->...pj", points - obj_pos[..., None, :], qt.quat_to_mat_np(obj_quat))
     return qt.sdf_distance(grid, local)
