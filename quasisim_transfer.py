@@ -2268,16 +2268,21 @@ def _sdf_vjp(saved: tuple, gd: np.ndarray, gn: np.ndarray) -> np.ndarray:
     return gp
 
 
+def _as_c(t: torch.Tensor) -> np.ndarray:
+    """A tensor's values as the C-contiguous float64 array the compiled kernels take (one signature for every call)."""
+    return np.ascontiguousarray(t.detach().numpy())
+
+
 class _SDFLookup(torch.autograd.Function):
     @staticmethod
     def forward(ctx, p, grid):
-        d, n, ctx.saved = _sdf_eval(grid, np.ascontiguousarray(p.detach().numpy().T))
+        d, n, ctx.saved = _sdf_eval(grid, _as_c(p.T))
         return torch.from_numpy(d), torch.from_numpy(n.T)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_d, grad_n):
-        gp = _sdf_vjp(ctx.saved, np.ascontiguousarray(grad_d.numpy()), np.ascontiguousarray(grad_n.numpy().T))
+        gp = _sdf_vjp(ctx.saved, _as_c(grad_d), _as_c(grad_n.T))
         return torch.from_numpy(gp.T), None
 
 
@@ -2482,10 +2487,9 @@ class _Frame(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, c, x, q, vw, s, sig, h0, h1, mass, inertia, lin_damping, ang_damping, wrench):
-        arr = lambda t: np.ascontiguousarray(t.detach().numpy())  # noqa: E731
-        S = (mass.item(), arr(inertia), lin_damping.item(), ang_damping.item())
-        state, ctx.saved = _frame(c, arr(x), arr(q), arr(vw), arr(s.T), arr(sig), arr(h0.T), arr(h1.T), S,
-                                  np.zeros(6) if wrench is None else arr(wrench))
+        S = (mass.item(), _as_c(inertia), lin_damping.item(), ang_damping.item())
+        state, ctx.saved = _frame(c, _as_c(x), _as_c(q), _as_c(vw), _as_c(s.T), _as_c(sig), _as_c(h0.T), _as_c(h1.T),
+                                  S, np.zeros(6) if wrench is None else _as_c(wrench))
         ctx.c, ctx.has_wrench = c, wrench is not None
         x, q, vw, s, sig = (torch.from_numpy(a) for a in state)
         return x, q, vw, s.T, sig
@@ -2493,8 +2497,7 @@ class _Frame(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, gx, gq, gvw, gs, gsig):
-        arr = lambda t: np.ascontiguousarray(t.numpy())  # noqa: E731
-        g, gh0, gh1, gS, gwr = _frame_vjp(ctx.c, ctx.saved, arr(gx), arr(gq), arr(gvw), arr(gs.T), arr(gsig))
+        g, gh0, gh1, gS, gwr = _frame_vjp(ctx.c, ctx.saved, _as_c(gx), _as_c(gq), _as_c(gvw), _as_c(gs.T), _as_c(gsig))
         gx, gq, gvw, gs, gsig = (torch.from_numpy(a) for a in g)
         gS = (torch.as_tensor(a, dtype=torch.float64) for a in gS)
         return (None, gx, gq, gvw, gs.T, gsig, torch.from_numpy(gh0.T), torch.from_numpy(gh1.T), *gS,
