@@ -81,8 +81,8 @@ class Args:
     20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
     table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
     (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
-    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: the stiffest-row rollout 2.5x (sweeps/bench_quasisim.sh: 190.7 vs
-    75.9 ms forward + backward), stages 1-2 ~2x"""
+    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: 4x the work of 1; with the compiled simulator the stiffest-row
+    rollout takes 74 ms forward + backward at 4 (sweeps/bench_quasisim.sh), stages 1-2 ~90 s"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
@@ -2101,8 +2101,8 @@ def build_object_sdf(vertices: np.ndarray, faces: np.ndarray, spacing: float = 0
 # lookup one autograd node). The torch version spent its time in per-op dispatch (~250 tiny ops per substep, ~3 us
 # each); interpreted numpy still paid ~1-2 us per op, ~0.25 ms per substep whatever the point count (bench_quasisim:
 # 190 ms for one 60-frame rollout at 4 substeps); compiled, an op costs what its arithmetic costs. Vectors are stored
-# along the first axis, (3, N), as in the numpy version it replaced. Compiled once per machine (cache=True: ~1 min,
-# then ~1 s to load); every array that enters is C-contiguous float64, so one signature serves every call.
+# along the first axis, (3, N), as in the numpy version it replaced. Compiled once per checkout (cache=True: ~1
+# min, then ~1 s to load); every array that enters is C-contiguous float64, so one signature serves every call.
 _JIT = numba.njit(cache=True)
 _GYRO_AXIS = np.array([0, 1, 2, 1, 0])  # (body axis, fraction of dt) of the split below
 _GYRO_FRAC = np.array([0.5, 0.5, 1.0, 0.5, 0.5])
@@ -2606,8 +2606,9 @@ class QuasiSim(torch.nn.Module):
     def _point_params(self, row: dict, num_points: int, share: int, table_keep: torch.Tensor | None = None
                       ) -> Contacts:
         """What step() needs besides the state, for P hand points then the kept table points (all hull points by
-        default): per contact k_n, k_d, k_f, mu and the softplus sharpness beta (and d_c), the hand's stiffness shared
-        out 1/share, the table's 1/(number of hull points); the object's points, the SDF grid, the step's constants."""
+        default): per contact k_n, k_d, k_f, mu and the softplus sharpness beta (d_c enters as beta d_c), the hand's
+        stiffness shared out 1/share, the table's 1/(number of hull points); the object's points, the SDF grid, the
+        step's constants."""
         obj = self.object_points if table_keep is None else self.object_points[table_keep]
         n_all, n_o = len(self.object_points), len(obj)
         tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)

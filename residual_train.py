@@ -1360,7 +1360,7 @@ def normalise_grads(params: list, how: str) -> float:
 
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
                     val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit",
-                    val_rollouts: int = 1) -> dict:
+                    val_rollouts: int = 3) -> dict:
     """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (window_loss,
     teacher forcing every reset_every frames; gradients normalised per window, normalise_grads), with early
     stopping: the newest val_rollouts buffer trajectories are held out (while others remain to train on) and the
@@ -1369,9 +1369,9 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     simulator's own loss ranges over 0..400 between windows), and the fit can make held-out transitions worse, so
     the kept state starts as the one it was given: never worse on the held-out trajectories than before this fit.
     Returns that held-out loss before ("first") and at the kept state ("last")."""
-    n_val = min(val_rollouts, len(buf.states) - 1)
-    first_val = len(buf.states) - max(n_val, 1)
-    train = [w for w in buf.windows(length) if not n_val or w[0] < first_val]
+    held = len(buf.states) > 1  # a lone trajectory is trained on and judged on
+    first_val = len(buf.states) - min(val_rollouts, len(buf.states) - 1) if held else 0
+    train = [w for w in buf.windows(length) if not held or w[0] < first_val]
     val_len = min(val_length, len(buf.ctrls[-1]))
     val = [(buf.states[i], t) for i in range(first_val, len(buf.states))
            for t in range(0, len(buf.ctrls[i]) - val_len + 1, max(1, val_len // 2))]
