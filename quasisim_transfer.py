@@ -2811,9 +2811,6 @@ def optimise(groups: list[dict], closure, iters: int, patience: int, tol: float,
             print(f"warning: {desc}: the simulation diverged at iteration {it} ({e}); kept the best iterate and "
                   f"stopped this optimisation", file=sys.stderr)
             break
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
         val = loss.item()
         log.append(val)
         if writer is not None:
@@ -2821,10 +2818,14 @@ def optimise(groups: list[dict], closure, iters: int, patience: int, tol: float,
             for k, v in terms.items():
                 writer.add_scalar(f"{tag}/{k}", v, it)
         bar.set_postfix(loss=f"{val:.4g}")
-        if val < best * (1 - tol):
+        improved = val < best * (1 - tol)
+        if improved:  # the parameters this loss was evaluated at, before the step moves them
             best, since = val, 0
             best_vals = [p.detach().clone() for p in params]
-        else:
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if not improved:
             since += 1
             if since >= patience:
                 break

@@ -261,6 +261,19 @@ def test_curriculum_presets_and_overrides():
         qt.curriculum_rows("table4", ((0.0, 0.0, -1.0, 1e2, 1e6, 0.5),))
 
 
+def test_optimise_keeps_the_iterate_its_best_loss_was_measured_at():
+    """A first step that overshoots must not be what is kept: the best loss belongs to the starting point."""
+    x = torch.tensor([1e-3], dtype=torch.float64, requires_grad=True)
+
+    def closure():
+        loss = x.square().sum()
+        return loss, {}
+
+    log = qt.optimise([dict(params=[x], lr=1.0)], closure, iters=10, patience=3, tol=1e-3, desc="overshoot")
+    assert log["loss_best"] == pytest.approx(1e-6) and log["iters"] >= 2
+    assert float(x) == pytest.approx(1e-3)
+
+
 def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_dir):
     """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
     keys, loadable with weights_only; a second run resumes every stage instead of redoing it."""
