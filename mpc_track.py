@@ -63,8 +63,8 @@ class Args:
     """largest allowed |qpos| difference of the replay check"""
 
     # ---- MPC cost (errors are divided by the success-level-1 sizes, so the terms are dimensionless) ----
-    horizon: int = 8
-    """look-ahead q of the sampling planner, in frames"""
+    horizon: int = 4
+    """look-ahead q of the sampling planner, in frames (see iterations for how it was chosen)"""
     w_object: float = 1.0
     """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
     w_keypoint: float = 0.02
@@ -100,10 +100,15 @@ class Args:
     # ---- sampling planner ----
     samples: int = 64
     """control sequences sampled per MPPI iteration (the current plan is always one of them)"""
-    iterations: int = 4
-    """MPPI iterations per frame. Measured, TACO 20:80 Shadow (one transfer.pt + residual.pt), rot deg / trans cm,
-    seeds 0 / 1 / 2: 32 x 2 iterations 21.4 / 9.5, 23.3 / 9.9, 14.8 / 2.5 (no S level); 64 x 2: 12.5 / 1.59 (seed 0,
-    S3); 32 x 4: 8.5 / 1.75 (S3); 64 x 4: 7.7 / 2.14, 5.7 / 1.29 (S3 both; ~4x the time of 32 x 2)"""
+    iterations: int = 8
+    """MPPI iterations per frame. A frame costs samples x horizon x iterations look-ahead frames. Measured, TACO 20:80
+    Shadow (one transfer.pt + residual.pt), rot deg / trans cm, seeds 0 / 1 / 2, at horizon 8: 32 samples x 2
+    iterations 21.4 / 9.5, 23.3 / 9.9, 14.8 / 2.5 (no S level); 64 x 2: 12.5 / 1.59 (seed 0, S3); 32 x 4: 8.5 / 1.75
+    (S3); 64 x 4: 7.7 / 2.14, 5.7 / 1.29 (S3 both). At the same cost, horizon 4 x 8 iterations against 8 x 4 (b15's
+    transfers, 64 samples): TACO Shadow 3.82 / 0.98, 4.65 / 1.67, 4.04 / 0.90 vs 7.11 / 2.00, 7.15 / 2.01, 6.27 / 1.94
+    (S3 all, S2 2 of 3 both); TACO EyeSight seeds 0 / 1 5.14 / 1.32, 4.20 / 0.92 vs 5.65 / 1.11, 6.25 / 1.10; DexMV
+    (not lifted either way) Shadow 12.9 vs 11.6 deg, EyeSight 5.9 vs 9.9 deg. Horizon 4 x 4 iterations: TACO Shadow
+    7.04 / 1.41, 11.03 / 2.36, 6.20 / 1.78; 4 x 12: 4.16 / 1.15, 2.96 / 0.95 (seeds 0, 2) at 1.7x the time"""
     temperature: float = 0.1
     """MPPI temperature as a fraction of the spread of the samples' costs (0 = keep the best sample)"""
     noise_root_pos: float = 0.01
