@@ -67,8 +67,12 @@ class Args:
     """look-ahead q of the sampling planner, in frames (see iterations for how it was chosen)"""
     w_object: float = 1.0
     """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
-    w_keypoint: float = 0.02
-    """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame"""
+    w_keypoint: float = 0.3
+    """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame. Measured (sampling,
+    b16's transfers, rot deg / trans cm / MPJPE mm), 0.02 -> 0.3: TACO Shadow seeds 0-2 mean 4.17 / 1.18 / 33.8 ->
+    4.22 / 1.21 / 29.6; DexMV Shadow seed 0 12.9 / 19.5 / 29.4 -> 8.35 / 19.6 / 22.4; TACO EyeSight 5.13 / 1.23 /
+    31.9 -> 6.09 / 1.49 / 29.9 (seed 0 loses S3 there); TACO Shadow seed 0 at 0.1: 4.56 / 1.30 / 32.7, at 1.0:
+    4.35 / 1.30 / 26.2 (loses S2): the hand stays nearer the person's without costing the object"""
     w_smooth: float = 0.01
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
     w_nominal: float = 0.001
