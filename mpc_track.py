@@ -23,6 +23,7 @@ from typing import Literal
 import mujoco
 import mujoco.rollout
 import numpy as np
+import scipy.ndimage
 import torch
 import tyro
 from torch.utils.tensorboard import SummaryWriter
@@ -132,9 +133,9 @@ class Args:
     # ---- pictures ----
     video: bool = True
     """render result/video.mp4 (robot and object in the target simulator beside the demo's hand and object)"""
-    video_width: int = 320
+    video_width: int = 480
     """width of the robot view in pixels"""
-    video_height: int = 240
+    video_height: int = 360
     """height of the robot view in pixels"""
 
 
@@ -655,9 +656,12 @@ def render_video(path: str, scene, qpos_frames: np.ndarray, demo: Demo, args: Ar
     model.vis.headlight.diffuse[:] = 0.6
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
-    pts = np.concatenate([np.asarray(demo.object_pos), np.asarray(demo.hand_keypoints).reshape(-1, 3)])
-    cam.lookat[:] = 0.5 * (pts.min(0) + pts.max(0))
-    cam.distance = 1.6 * float(np.ptp(pts, axis=0).max()) + 0.25
+    # a camera that follows the hand and object (smoothed over ~half a second) at the distance that frames the
+    # largest single frame: one fixed view of the whole clip shows a 35 cm lift with the hand a few pixels wide
+    pts = np.concatenate([np.asarray(demo.object_pos)[:, None], np.asarray(demo.hand_keypoints)], axis=1)
+    centre = scipy.ndimage.gaussian_filter1d(0.5 * (pts.min(1) + pts.max(1)), sigma=demo.fps / 4, axis=0,
+                                             mode="nearest")
+    cam.distance = 2.2 * float(np.ptp(pts, axis=1).max()) + 0.1
     cam.azimuth, cam.elevation = 150.0, -25.0
     a = scene.object_qpos_adr
     root_z = int(scene.hand_qpos_adr[2])
@@ -666,6 +670,7 @@ def render_video(path: str, scene, qpos_frames: np.ndarray, demo: Demo, args: Ar
             imageio.get_writer(tmp, fps=demo.fps, codec="libx264", macro_block_size=16) as writer:
         for t, q in enumerate(tqdm(qpos_frames, desc="video", leave=False, disable=None)):
             kp = np.asarray(demo.hand_keypoints[t], np.float64)
+            cam.lookat[:] = centre[t]
             data.qpos[:] = q
             data.qpos[root_z] += 100.0  # the robot hand out of the demo panel
             data.qpos[a : a + 3], data.qpos[a + 3 : a + 7] = demo.object_pos[t], demo.object_quat[t]
