@@ -124,6 +124,11 @@ class Args:
     """weight of the mean squared penetration depth [m] of hand points inside the object"""
     w_act: float = 1.0
     """weight of the squared per-point offsets alpha * a [m] (the point set stays near its hand)"""
+    knot_every: int = 5
+    """the curriculum rows optimise offsets of the controls at knots this many frames apart, linearly interpolated
+    between them (1 = every frame on its own). Adam steps every coordinate by ~lr whatever its gradient's size, so
+    per-frame controls random-walk on the rows' noisy object gradients: root acceleration robot point set -> final
+    row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO 20:80); with knots 5 frames apart it stays 17 / 33"""
     resume: bool = True
     """continue a run from runs/NAME/stages.pt (each finished stage is kept)"""
     video: bool = True
@@ -2761,6 +2766,18 @@ def point_trajectory(fk: TorchFK, body: torch.Tensor, local: torch.Tensor, q: to
     return pts if actuation is None or alpha == 0 else pts + alpha * actuation
 
 
+def knot_basis(T: int, every: int, dtype=torch.float64) -> torch.Tensor:
+    """(T, K) piecewise-linear interpolation to T frames from K knots `every` frames apart (and one at the last)."""
+    knots = torch.as_tensor(sorted(set(range(0, T - 1, max(every, 1))) | {T - 1}), dtype=dtype)
+    t = torch.arange(T, dtype=dtype)
+    seg = torch.clamp(torch.searchsorted(knots, t, right=True) - 1, 0, len(knots) - 2)
+    u = (t - knots[seg]) / (knots[seg + 1] - knots[seg])
+    w = torch.zeros(T, len(knots), dtype=dtype)
+    w[torch.arange(T), seg] = 1 - u
+    w[torch.arange(T), seg + 1] += u
+    return w
+
+
 def _second_diff(x: torch.Tensor) -> torch.Tensor:
     return (x[2:] - 2 * x[1:-1] + x[:-2]).square().mean() if len(x) > 2 else x.sum() * 0
 
@@ -2902,11 +2919,17 @@ class TransferProblem:
         ident = optimise([dict(params=self.sim.S_parameters(), lr=a.lr_s)], s_closure, a.s_iters, a.patience, a.tol,
                          f"{label} identify S", writer, f"{tag}_S")
 
+        basis = knot_basis(self.T, a.knot_every, q.dtype)
+        q_start = q.detach().clone()
+        knots = torch.zeros(basis.shape[1], q.shape[1], dtype=q.dtype, requires_grad=True)
+
         def closure():
-            loss, terms, _ = self.losses(hand, fk, body, local, q, None, row, "keypoints")
+            loss, terms, _ = self.losses(hand, fk, body, local, q_start + basis @ knots, None, row, "keypoints")
             return loss, terms
-        opt_log = optimise([dict(params=[q], lr=a.lr)], closure, a.ctrl_iters, a.patience, a.tol, f"{label} controls",
-                           writer, f"{tag}_ctrl")
+        opt_log = optimise([dict(params=[knots], lr=a.lr)], closure, a.ctrl_iters, a.patience, a.tol,
+                           f"{label} controls", writer, f"{tag}_ctrl")
+        with torch.no_grad():
+            q.copy_(q_start + basis @ knots)
         with torch.no_grad():
             _, _, res = self.losses(hand, fk, body, local, q, None, row, "keypoints")
         return dict(q=q.detach().clone(), row=row, opt=opt_log, ident=ident, S=_S_plain(self.sim),

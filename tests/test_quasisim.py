@@ -274,6 +274,15 @@ def test_optimise_keeps_the_iterate_its_best_loss_was_measured_at():
     assert float(x) == pytest.approx(1e-3)
 
 
+def test_knot_basis_interpolates_linearly_between_knots():
+    B = qt.knot_basis(13, 5)  # knots at frames 0, 5, 10, 12
+    assert B.shape == (13, 4) and torch.allclose(B.sum(1), torch.ones(13, dtype=B.dtype))
+    knots_at = torch.tensor([0.0, 5.0, 10.0, 12.0], dtype=B.dtype)
+    line = 0.3 + 0.7 * knots_at  # a line through the knots is reproduced at every frame
+    assert torch.allclose(B @ line, 0.3 + 0.7 * torch.arange(13, dtype=B.dtype))
+    assert torch.equal(qt.knot_basis(6, 1), torch.eye(6, dtype=B.dtype))
+
+
 def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_dir):
     """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
     keys, loadable with weights_only; a second run resumes every stage instead of redoing it."""
