@@ -2768,7 +2768,7 @@ def point_trajectory(fk: TorchFK, body: torch.Tensor, local: torch.Tensor, q: to
 
 def knot_basis(T: int, every: int, dtype=torch.float64) -> torch.Tensor:
     """(T, K) piecewise-linear interpolation to T frames from K knots `every` frames apart (and one at the last)."""
-    knots = torch.as_tensor(sorted(set(range(0, T - 1, max(every, 1))) | {T - 1}), dtype=dtype)
+    knots = torch.as_tensor(sorted(set(range(0, T - 1, every)) | {T - 1}), dtype=dtype)
     t = torch.arange(T, dtype=dtype)
     seg = torch.clamp(torch.searchsorted(knots, t, right=True) - 1, 0, len(knots) - 2)
     u = (t - knots[seg]) / (knots[seg + 1] - knots[seg])
@@ -2930,7 +2930,6 @@ class TransferProblem:
                            f"{label} controls", writer, f"{tag}_ctrl")
         with torch.no_grad():
             q.copy_(q_start + basis @ knots)
-        with torch.no_grad():
             _, _, res = self.losses(hand, fk, body, local, q, None, row, "keypoints")
         return dict(q=q.detach().clone(), row=row, opt=opt_log, ident=ident, S=_S_plain(self.sim),
                     metrics=self.metrics(hand, fk, res["q"], res["pts"], res["out"], res["depth"], row),
@@ -2992,7 +2991,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
     t_start = time.time()
     if args.hand not in HAND_NAMES:
         raise InputError(f"--hand: unknown hand {args.hand!r} (choose from {', '.join(HAND_NAMES)})")
-    for name in ("substeps", "num_points", "human_points", "threads"):
+    for name in ("substeps", "num_points", "human_points", "threads", "knot_every"):
         if getattr(args, name) < 1:
             raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
     torch.manual_seed(args.seed)
