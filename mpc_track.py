@@ -656,7 +656,7 @@ def render_video(path: str, scene, qpos_frames: np.ndarray, demo: Demo, args: Ar
     model.vis.headlight.diffuse[:] = 0.6
     data = mujoco.MjData(model)
     cam = mujoco.MjvCamera()
-    # a camera that follows the hand and object (smoothed over ~half a second) at the distance that frames the
+    # a camera that follows the hand and object (Gaussian, sigma a quarter second) at the distance that frames the
     # largest single frame: one fixed view of the whole clip shows a 35 cm lift with the hand a few pixels wide
     pts = np.concatenate([np.asarray(demo.object_pos)[:, None], np.asarray(demo.hand_keypoints)], axis=1)
     centre = scipy.ndimage.gaussian_filter1d(0.5 * (pts.min(1) + pts.max(1)), sigma=demo.fps / 4, axis=0,
