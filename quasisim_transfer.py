@@ -128,7 +128,9 @@ class Args:
     """the curriculum rows optimise offsets of the controls at knots this many frames apart, linearly interpolated
     between them (1 = every frame on its own). Adam steps every coordinate by ~lr whatever its gradient's size, so
     per-frame controls random-walk on the rows' noisy object gradients: root acceleration robot point set -> final
-    row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO 20:80); with knots 5 frames apart it stays 17 / 33"""
+    row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO 20:80); with knots 5 frames apart it stays 17 / 33.
+    In MuJoCo (sampling MPC, both real clips, 3 seeds) 1 -> 5: Shadow 6.78 deg / 10.4 cm -> 8.74 / 4.86 (DexMV's bottle
+    is lifted; TACO loses S2), EyeSight 7.45 / 10.3 -> 4.87 / 1.61; the transfer takes ~2x longer (later early stop)"""
     resume: bool = True
     """continue a run from runs/NAME/stages.pt (each finished stage is kept)"""
     video: bool = True
