@@ -76,6 +76,16 @@ class Args:
     curriculum_table: tuple[tuple[float, float, float, float, float, float], ...] | None = None
     """the curriculum itself, overriding the preset: rows of (alpha, d_c [m], k_n [N/m], k_d [N s/m], k_f [N/m], mu);
     stiffnesses are whole-hand values (each of P points gets 1/P); row 1 with alpha > 0 is the point-set stage"""
+    max_stiffening: float = 0.0
+    """largest factor by which k_n and k_f may grow from one articulated simulator to the next: where the table jumps
+    further, intermediate simulators are inserted (k_n, k_f, k_d geometric, d_c and mu linear), named after the row
+    they follow (curriculum_08_1, ...); 0 = the table's rows only. Table 4's last step tightens everything 10x at once,
+    and each of the three alone drops the object that row 8's controls hold (DexMV Shadow, row 8 11.5 deg / 1.4 cm:
+    d_c 0 -> 59.7 / 7.1, 3x k_n -> 71 / 11, 10x k_f -> lost at frame 17). Measured at 1.5 (8 more simulators), Shadow,
+    final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.0 / 20.1 / 1.8, TACO 11.2 / 11.3 /
+    11.3 -> 9.9 / 11.8 / 7.2; but identification then lowers the mass further (DexMV 0.086 -> 0.027 kg), MuJoCo is
+    unchanged (sampling MPC seed 0: TACO 3.01 deg / 1.04 cm -> 2.76 / 0.93, DexMV not lifted either way) and the
+    transfer takes ~20 % longer (mean 259 vs 215 s, shared machine), so it is off by default"""
     substeps: int = 4
     """simulator substeps per demo frame. Linearly implicit, so 1 is already stable, but not accurate: TACO Shadow
     20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
@@ -102,6 +112,15 @@ class Args:
     """control-optimisation iterations per curriculum simulator (seed: 100)"""
     s_iters: int = 15
     """parameter-identification iterations per curriculum simulator, controls fixed (seed: 1000)"""
+    identify_mass: bool = True
+    """identify the object's mass and inertia along with its damping (seed); --no-identify-mass keeps them at
+    --object-density's. With a kinematic hand only the ratio of contact stiffness to mass is observable, and each
+    simulator's identification lowers the mass, undoing part of the curriculum's stiffening: DexMV Shadow 0.28 ->
+    0.086 kg over Table 4 (the YCB mustard bottle weighs 0.60 kg), TACO 0.63 -> 0.47 kg. Measured without it,
+    Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.5 / 3.4 / 2.4 (held in all
+    three), TACO 11.2 / 11.3 / 11.3 -> 11.2 / 11.2 / 11.5 (lost either way); in MuJoCo (sampling MPC seed 0) the
+    0.63 kg TACO tool then ends 6.97 deg / 2.03 cm off, no S level, against 3.01 / 1.04, S2 S3 with the 0.47 kg one,
+    so the seed's identification stays the default"""
     lr: float = 2e-3
     """Adam learning rate of the controls (rad, m; seed: 5e-4, too slow for these iteration counts)"""
     lr_actuation: float = 2e-2
@@ -2010,6 +2029,27 @@ def curriculum_rows(name: str, table=None) -> list[dict]:
     return rows
 
 
+def refine_curriculum(rows: list[dict], max_factor: float) -> tuple[list[dict], list[str]]:
+    """Rows with intermediate simulators inserted wherever k_n or k_f grows by more than max_factor from one row to
+    the next (rows of equal alpha only: the point-set row is another kind of simulator), and the stage names:
+    curriculum_NN for table row NN, curriculum_NN_J for the J-th simulator inserted after it."""
+    out, names = [rows[0]], ["curriculum_01"]
+    for i in range(1, len(rows)):
+        a, b = rows[i - 1], rows[i]
+        grow = max((b[k] / a[k] for k in ("k_n", "k_f") if a[k] > 0 and b[k] > 0), default=1.0)
+        steps = 1
+        if max_factor > 1 and grow > max_factor and a["alpha"] == b["alpha"]:
+            steps = int(np.ceil(np.log(grow) / np.log(max_factor) - 1e-9))
+        for j in range(1, steps):
+            u = j / steps
+            out.append({k: a[k] * (b[k] / a[k]) ** u if k in ("k_n", "k_f", "k_d") and a[k] > 0 and b[k] > 0
+                        else (1 - u) * a[k] + u * b[k] for k in CURRICULUM_COLUMNS})
+            names.append(f"curriculum_{i:02d}_{j}")
+        out.append(b)
+        names.append(f"curriculum_{i + 1:02d}")
+    return out, names
+
+
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of (..., 4) w x y z quaternions."""
     aw, av = a[..., :1], a[..., 1:]
@@ -2864,7 +2904,10 @@ class TransferProblem:
         if demo.num_frames < 3:
             raise InputError(f"--demo {args.demo}: needs at least 3 frames, the window has {demo.num_frames}")
         self.args, self.demo, self.T = args, demo, demo.num_frames
-        self.rows = curriculum_rows(args.curriculum, args.curriculum_table)
+        if args.max_stiffening != 0 and not args.max_stiffening > 1:
+            raise InputError(f"--max-stiffening: must be > 1 (or 0 = off), got {args.max_stiffening}")
+        self.rows, self.row_names = refine_curriculum(curriculum_rows(args.curriculum, args.curriculum_table),
+                                                      args.max_stiffening)
         R0 = quat_to_mat_np(demo.object_quat[0])
         self.table_z = float((demo.object_vertices @ R0.T + demo.object_pos[0])[:, 2].min())
         self.sim = QuasiSim(demo.object_vertices, demo.object_faces, fps=demo.fps, substeps=args.substeps,
@@ -2918,7 +2961,9 @@ class TransferProblem:
         def s_closure():
             loss, terms, _ = self.losses(hand, fk, body, local, q.detach(), None, row, "keypoints")
             return loss, terms
-        ident = optimise([dict(params=self.sim.S_parameters(), lr=a.lr_s)], s_closure, a.s_iters, a.patience, a.tol,
+        identified = self.sim.S_parameters() if a.identify_mass else [self.sim.log_lin_damping,
+                                                                        self.sim.log_ang_damping]
+        ident = optimise([dict(params=identified, lr=a.lr_s)], s_closure, a.s_iters, a.patience, a.tol,
                          f"{label} identify S", writer, f"{tag}_S")
 
         basis = knot_basis(self.T, a.knot_every, q.dtype)
@@ -3090,14 +3135,14 @@ def run_transfer(args: Args, demo: Demo) -> dict:
         stopped_at = None
         first = 1 if point_row is not None else 0
         for i in range(first, len(rows)):
-            name = f"curriculum_{i + 1:02d}"
+            name = prob.row_names[i]
             if name in state["done"]:
                 q = state["stage"][name]["q"].clone().requires_grad_(True)
                 sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in state["stage"][name]["S"].items()})
                 continue
             try:
-                entry = prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3.{i + 1}", writer,
-                                            f"3_{i + 1:02d}")
+                entry = prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3 {name}", writer,
+                                            f"3_{name.removeprefix('curriculum_')}")
             except FloatingPointError as e:
                 # a stiffer row that diverges even at its best iterate: the curriculum ends at the last stage that
                 # finished (reported), rather than losing the whole transfer

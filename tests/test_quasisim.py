@@ -261,6 +261,17 @@ def test_curriculum_presets_and_overrides():
         qt.curriculum_rows("table4", ((0.0, 0.0, -1.0, 1e2, 1e6, 0.5),))
 
 
+def test_refined_curriculum_keeps_the_table_and_stiffens_by_at_most_the_factor():
+    table = qt.curriculum_rows("table4")
+    rows, names = qt.refine_curriculum(table, 1.5)
+    assert [rows[names.index(f"curriculum_{i + 1:02d}")] for i in range(len(table))] == table
+    assert names[-1] == "curriculum_10" and names.count("curriculum_08_5") == 1 and "curriculum_08_6" not in names
+    assert not any(n.startswith("curriculum_01_") for n in names)  # the point-set row is not blended into the rest
+    for a, b in zip(rows[1:-1], rows[2:], strict=True):
+        assert b["k_n"] / a["k_n"] <= 1.5 + 1e-9 and b["k_f"] / a["k_f"] <= 1.5 + 1e-9 and b["d_c"] <= a["d_c"]
+    assert qt.refine_curriculum(table, 0) == (table, [f"curriculum_{i + 1:02d}" for i in range(len(table))])
+
+
 def test_optimise_keeps_the_iterate_its_best_loss_was_measured_at():
     """A first step that overshoots must not be what is kept: the best loss belongs to the starting point."""
     x = torch.tensor([1e-3], dtype=torch.float64, requires_grad=True)
@@ -299,7 +310,9 @@ def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_
     assert first.returncode == 0, first.stderr[-2000:]
     line = json.loads(first.stdout.strip().splitlines()[-1])
     assert {"rot_err_deg", "trans_err_cm", "mpjpe_mm", "cd_mm", "wall_s", "stages"} <= set(line)
-    assert len(line["stages"]) == 2 + 6  # human, robot point set, table5's six articulated simulators
+    # human, robot point set, table5's six articulated simulators and those --max-stiffening puts between them
+    refined = qt.refine_curriculum(qt.curriculum_rows("table5"), qt.Args().max_stiffening)
+    assert set(line["stages"]) == {"human", "robot_points", *refined[1][1:]}
     ck = torch.load(tmp_path / "runs/t/transfer.pt", weights_only=True)
     for key in ("kind", "version", "args", "demo_path", "demo_sha256", "demo", "hand", "hand_params", "fps",
                 "robot_qpos", "ctrl", "object_pos", "object_quat", "S", "curriculum", "curriculum_log", "metrics",
@@ -322,6 +335,9 @@ def test_bad_input_exits_2(tmp_path, monkeypatch):
     r = subprocess.run([sys.executable, str(qt.__file__), "--demo", "synthetic:lift:box", "--curriculum", "table9",
                         "--run-name", "bad"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "curriculum" in r.stderr
+    r = subprocess.run([sys.executable, str(qt.__file__), "--demo", "synthetic:lift:box", "--max-stiffening", "0.5",
+                        "--run-name", "bad"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--max-stiffening" in r.stderr and not (tmp_path / "runs/bad/args.json").exists()
 
 
 def test_stage_metrics_tell_when_and_why_the_object_is_lost():
@@ -347,3 +363,23 @@ def test_stage_metrics_tell_when_and_why_the_object_is_lost():
     depth = -float(prob.sim.sdf_lookup(prob.sim.com_local[None])[0])
     assert m["contact_points"] == 10 and m["grip_n"] == pytest.approx(row["k_n"] * depth, rel=1e-3)
     assert m["weight_n"] == pytest.approx(prob.sim.S()["mass"].item() * 9.81)
+
+
+@pytest.mark.parametrize("identify_mass", [True, False])
+def test_identification_moves_the_mass_only_when_asked(identify_mass):
+    """--no-identify-mass: a curriculum simulator's identification fits the damping and leaves mass and inertia at
+    their density-based values; by default (the seed) all of S moves."""
+    demo = qt.synthetic_demo("lift", "box")
+    # 6x the mass the box was simulated with (0.6 vs 0.1 kg): the lifted box lags, so identification has work to do
+    args = qt.Args(demo="synthetic:lift:box", identify_mass=identify_mass, object_density=4000.0, s_iters=3,
+                   ctrl_iters=0, num_points=200)
+    prob = qt.TransferProblem(args, demo)
+    hand = qt.load_hand("shadow")
+    body, local = qt.sample_surface_points(hand, args.num_points)
+    q = torch.as_tensor(qt.retarget(hand, demo.hand_keypoints, fps=demo.fps)[0]).requires_grad_(True)
+    before = {k: v.detach().clone() for k, v in prob.sim.S().items()}
+    entry = prob.curriculum_row(hand, qt.TorchFK(hand), body, local, q, prob.rows[1], "identify")  # soft: in touch
+    after = prob.sim.S()
+    assert entry["ident"]["iters"] == 3
+    for k in ("mass", "inertia_diag"):
+        assert torch.equal(after[k], before[k]) != identify_mass, k
