@@ -298,6 +298,7 @@ def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_
     """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
     keys, loadable with weights_only; a second run resumes every stage instead of redoing it."""
     import json
+    import os
     import subprocess
     import sys
 
@@ -325,6 +326,16 @@ def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_
     assert second.returncode == 0, second.stderr[-2000:]
     assert "identify S" not in second.stderr  # every stage came from stages.pt
     assert json.loads(second.stdout.strip().splitlines()[-1])["stages"] == line["stages"]
+    # sweeps/diagnose_curriculum.py replays a finished stage's controls: under its own row it reproduces the stage
+    diag = subprocess.run([sys.executable, "-m", "sweeps.diagnose_curriculum", "--run", str(tmp_path / "runs/t"),
+                           "--stage", "curriculum_03", "--rows", "0", "40000", "1e7", "--line-search",
+                           "--steps", "1e-4"],
+                          capture_output=True, text=True, timeout=600, cwd=os.path.dirname(script))
+    assert diag.returncode == 0, diag.stderr[-2000:]
+    out = json.loads(diag.stdout.strip().splitlines()[-1])
+    for k in ("rot_err_deg", "trans_err_cm", "lost_frame"):
+        assert out["replays"][0][k] == pytest.approx(line["stages"]["curriculum_03"][k], abs=1e-3), k
+    assert len(out["replays"]) == 2 and [s["step"] for s in out["line_search"]] == [0.0, 1e-4]
 
 
 def test_bad_input_exits_2(tmp_path, monkeypatch):
