@@ -4,9 +4,10 @@
 
 Reads each run's mpc_track.json (the JSON last line of mpc_track.py). Writes OUT.md (one row per run, then one row
 per hand x simulator x planner group with means and success rates over its clips), OUT.json and OUT.png, and prints
-the groups as one JSON object on its last line. Runs of one clip and configuration with several MPC seeds (run names
-ending __seedK, bench_transfer.sh MPC_SEEDS) are first averaged per clip (success: the fraction of seeds); the group
-then also reports runs and, per error metric, the mean over clips of the spread (std) over seeds.
+the groups as one JSON object on its last line. Runs of one clip and configuration with several seeds (transfer seeds:
+a __tseedK part, bench_transfer.sh TRANSFER_SEEDS; MPC seeds: names ending __seedK, MPC_SEEDS) are first averaged per
+clip (success: the fraction of seeds); the group then also reports runs and, per error metric, the mean over clips of
+the spread (std) over seeds.
 """
 
 from __future__ import annotations
@@ -36,6 +37,10 @@ class Args:
     """row fields that define a group (set = real | synthetic; config = the run name after PREFIX__CLIP__)"""
 
 
+def _numbered(part: str, tag: str) -> bool:
+    return part.startswith(tag) and part[len(tag):].isdigit()
+
+
 def load_rows(patterns) -> list[dict]:
     rows = []
     for pat in patterns:
@@ -51,9 +56,10 @@ def load_rows(patterns) -> list[dict]:
             parts = row["run"].split("__")
             row["clip"] = parts[1] if len(parts) > 2 else row["run"]
             row["config"] = "__".join(parts[2:]) if len(parts) > 2 else "-"
-            seeded = len(parts) > 3 and parts[-1].startswith("seed") and parts[-1][len("seed"):].isdigit()
-            # the clip and configuration a run belongs to, whatever its MPC seed
-            row["case"] = "__".join(parts[:-1] if seeded else parts)
+            # the clip and configuration a run belongs to, whatever its transfer seed (a tseedK part) and MPC seed
+            # (a last part seedK)
+            row["case"] = "__".join(p for i, p in enumerate(parts) if not (
+                (i > 1 and _numbered(p, "tseed")) or (i == len(parts) - 1 and i > 2 and _numbered(p, "seed"))))
             demo = str(row.get("demo", ""))
             row["set"] = "synthetic" if demo.startswith("synthetic:") else "real"
             row.setdefault("model", "-")

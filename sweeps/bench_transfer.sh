@@ -17,6 +17,10 @@
 #      MPC_SEEDS (default "0"; several, e.g. "0 1 2": one MPC run per seed (open-loop once), named __seedK for
 #      K > 0, and the table averages them per clip with their spread: one seed's DexMV rotation error ranged 7.9-29
 #      deg),
+#      TRANSFER_SEEDS (default "0"; several, e.g. "0 1 2": stages 1-2 once per seed (quasisim_transfer --seed),
+#      named __tseedK for K > 0, each followed by its residual and MPC runs; the table averages a clip over transfer
+#      and MPC seeds alike: whether the stiffest curriculum simulators keep DexMV's bottle changed with the transfer
+#      seed in 1 of 3 seeds),
 #      PREFIX (run-name prefix, default bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,6 +31,7 @@ SIMS=(${SIMS:-mujoco pybullet})
 MUJOCO_PLANNERS="${MUJOCO_PLANNERS:-sampling gradient}"
 PYBULLET_PLANNERS="${PYBULLET_PLANNERS:-gradient}"
 MPC_SEEDS=(${MPC_SEEDS:-0})
+TRANSFER_SEEDS=(${TRANSFER_SEEDS:-0})
 DATA=../shared/data
 # name|demo spec|frames window (60 frames: DexMV's lift of the mustard bottle, TACO's lift-off of the tool)
 REAL=("dexmv_mustard|$DATA/dexmv_relocate_mustard|50:110" "taco_017|$DATA/taco/20231104_017.pkl|20:80")
@@ -46,25 +51,29 @@ for clip in "${ALL[@]}"; do for hand in "${HANDS[@]}"; do JOBS+=("$clip|$hand");
 
 run_job() {
   IFS='|' read -r name spec frames hand <<<"${JOBS[$1]}"
-  local base="${PREFIX}__${name}__${hand}"
   local fr=()
   [[ -n "$frames" ]] && fr=(--frames "$frames")
-  [[ -f "runs/${base}__transfer/transfer.pt" ]] ||
-    python quasisim_transfer.py --demo "$spec" "${fr[@]}" --hand "$hand" --run-name "${base}__transfer"
-  for sim in "${SIMS[@]}"; do
-    python residual_train.py --transfer "runs/${base}__transfer/transfer.pt" --sim "$sim" \
-      --run-name "${base}__${sim}__residual"
-    planners="$MUJOCO_PLANNERS"
-    [[ "$sim" == pybullet ]] && planners="$PYBULLET_PLANNERS"
-    for planner in $planners; do
-      seeds=("${MPC_SEEDS[@]}")
-      [[ "$planner" == open-loop ]] && seeds=(0)  # a replay draws nothing: b14 ran it 3x to identical figures
-      for seed in "${seeds[@]}"; do
-        local tag=""
-        [[ "$seed" != 0 ]] && tag="__seed${seed}"
-        python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
-          --residual "runs/${base}__${sim}__residual/residual.pt" --sim "$sim" --planner "$planner" \
-          --seed "$seed" --run-name "${base}__${sim}__${planner}${tag}"
+  for tseed in "${TRANSFER_SEEDS[@]}"; do
+    local base="${PREFIX}__${name}__${hand}"
+    [[ "$tseed" != 0 ]] && base+="__tseed${tseed}"
+    [[ -f "runs/${base}__transfer/transfer.pt" ]] ||
+      python quasisim_transfer.py --demo "$spec" "${fr[@]}" --hand "$hand" --seed "$tseed" \
+        --run-name "${base}__transfer"
+    for sim in "${SIMS[@]}"; do
+      python residual_train.py --transfer "runs/${base}__transfer/transfer.pt" --sim "$sim" \
+        --run-name "${base}__${sim}__residual"
+      planners="$MUJOCO_PLANNERS"
+      [[ "$sim" == pybullet ]] && planners="$PYBULLET_PLANNERS"
+      for planner in $planners; do
+        seeds=("${MPC_SEEDS[@]}")
+        [[ "$planner" == open-loop ]] && seeds=(0)  # a replay draws nothing: b14 ran it 3x to identical figures
+        for seed in "${seeds[@]}"; do
+          local tag=""
+          [[ "$seed" != 0 ]] && tag="__seed${seed}"
+          python mpc_track.py --transfer "runs/${base}__transfer/transfer.pt" \
+            --residual "runs/${base}__${sim}__residual/residual.pt" --sim "$sim" --planner "$planner" \
+            --seed "$seed" --run-name "${base}__${sim}__${planner}${tag}"
+        done
       done
     done
   done

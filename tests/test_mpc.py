@@ -240,7 +240,8 @@ def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
     clips, success = fraction of clips, JSON last line."""
     rows = [("bench__a__shadow__mujoco__sampling", "x.pkl", 10.0, 1.0, 1), ("bench__b__shadow__mujoco__sampling",
             "synthetic:lift:box", 20.0, 3.0, 0), ("bench__c__shadow__mujoco__sampling", "y.pkl", 30.0, 5.0, 0),
-            ("bench__a__shadow__mujoco__sampling__seed1", "x.pkl", 14.0, 3.0, 0)]
+            ("bench__a__shadow__mujoco__sampling__seed1", "x.pkl", 14.0, 3.0, 0),
+            ("bench__a__shadow__tseed1__mujoco__sampling", "x.pkl", 18.0, 2.0, 1)]
     for run, demo, rot, trans, s3 in rows:
         (tmp_path / run).mkdir()
         out = {"rot_err_deg": rot, "trans_err_cm": trans, "mpjpe_mm": 1.0, "cd_mm": 1.0, "success_s1": 0.0,
@@ -252,12 +253,13 @@ def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
                         "--out", str(tmp_path / "summary")], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
     last = json.loads(p.stdout.strip().splitlines()[-1])
-    assert last["clips"] == 3 and last["runs"] == 4
+    assert last["clips"] == 3 and last["runs"] == 5
     groups = {g["set"]: g for g in last["groups"]}
-    assert groups["real"]["clips"] == 2 and groups["real"]["runs"] == 3
-    assert groups["real"]["rot_err_deg"] == pytest.approx((12.0 + 30.0) / 2)  # clip a: mean of its two seeds
-    assert groups["real"]["rot_err_deg_seed_std"] == pytest.approx(2.0)
-    assert groups["real"]["success_s3"] == pytest.approx(0.25) and groups["synthetic"]["trans_err_cm"] == 3.0
+    assert groups["real"]["clips"] == 2 and groups["real"]["runs"] == 4
+    # clip a: the mean of its three runs (two MPC seeds of transfer seed 0, one of transfer seed 1)
+    assert groups["real"]["rot_err_deg"] == pytest.approx((14.0 + 30.0) / 2)
+    assert groups["real"]["rot_err_deg_seed_std"] == pytest.approx(np.std([10.0, 14.0, 18.0]))
+    assert groups["real"]["success_s3"] == pytest.approx(1 / 3) and groups["synthetic"]["trans_err_cm"] == 3.0
     assert "rot_err_deg_seed_std" not in groups["synthetic"]
     assert groups["real"]["wall_s_transfer"] == 100.0
     md = (tmp_path / "summary.md").read_text()
