@@ -43,14 +43,15 @@ class Args:
 
 def load_stage(args: Args):
     """The transfer problem of args.run, its robot hand and point set, and the stage's entry (S applied)."""
-    saved = json.load(open(os.path.join(args.run, "args.json")))
+    with open(os.path.join(args.run, "args.json")) as f:
+        saved = json.load(f)
     fields = {f.name for f in dataclasses.fields(qt.Args)}
     targs = qt.Args(**{k: v for k, v in saved.items() if k in fields})
     stages = torch.load(os.path.join(args.run, "stages.pt"), weights_only=True)
     if args.stage not in stages["stage"] or "row" not in stages["stage"][args.stage]:
         done = [n for n in stages["done"] if n.startswith("curriculum_")]
         raise qt.InputError(f"--stage: {args.stage!r} is not a finished curriculum stage of {args.run} ({done})")
-    prob = qt.TransferProblem(targs, qt.load_demo(targs.demo, targs.frames))
+    prob = qt.TransferProblem(targs, qt.load_demo(targs.demo, targs.frames, mano_dir=targs.mano_dir))
     hand = qt.load_hand(targs.hand)
     body, local = qt.sample_surface_points(hand, targs.num_points, seed=targs.seed)
     entry = stages["stage"][args.stage]
