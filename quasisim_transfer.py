@@ -2551,6 +2551,12 @@ class _Frame(torch.autograd.Function):
                 torch.from_numpy(gwr) if ctx.has_wrench else None)
 
 
+# A culled rollout picks its points along a guessed trajectory this much [m] beyond the contact's reach, so that the
+# rollout rarely strays enough to need a second pass. Teacher-forced world-model windows (TACO Shadow, 7 chunks of 3
+# frames, guessed along the recording) redo 3.8 of 7 chunks at 5 mm, 1.2 at 1 cm, 0.3 at 2 cm (2x the points)
+CULL_SLACK = 0.01
+
+
 class QuasiSim(torch.nn.Module):
     """Differentiable quasi-physical simulator: a kinematic hand point set, one rigid object, a table (DESIGN §5).
 
@@ -2685,80 +2691,131 @@ class QuasiSim(torch.nn.Module):
         return dict(zip(("x", "q", "vw", "s", "sig"), out, strict=True))
 
     def min_sdf(self, hand_points: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
-        """Per hand point, a lower bound (nearest voxel minus one voxel diagonal) of the smallest signed distance a
-        step sees, frame t+1's point vs. the object at frame t: cheap enough to run on every point every rollout."""
+        """Per hand point of (..., T, P, 3), a lower bound (nearest voxel minus one voxel diagonal) of the smallest
+        signed distance a step sees, frame t+1's point vs. the object at frame t (poses (..., T, 3), (..., T, 4)):
+        cheap enough to run on every point every rollout. Returns (..., P)."""
         with torch.no_grad():
-            local = self.object_frame(hand_points[1:].to(pos.dtype), pos[:-1], quat[:-1]).reshape(-1, 3)
-            u = (local - self.sdf_origin) / self.sdf["spacing"]
+            local = self.object_frame(hand_points[..., 1:, :, :].to(pos.dtype), pos[..., :-1, :], quat[..., :-1, :])
+            u = (local.reshape(-1, 3) - self.sdf_origin) / self.sdf["spacing"]
             uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), self.sdf_hi)
             d = self.sdf_table[(uc.round().long() * self.sdf_strides).sum(-1), 0] + (u - uc).norm(dim=-1) * self.sdf[
                 "spacing"]
-            return (d - 0.87 * self.sdf["spacing"]).reshape(len(pos) - 1, -1).amin(0)
+            return (d - 0.87 * self.sdf["spacing"]).reshape(local.shape[:-1]).amin(-2)
 
     def _table_near(self, pos: torch.Tensor, quat: torch.Tensor, margin: float) -> torch.Tensor:
+        """Hull points (..., N) that come within margin of the table along poses (..., T, 3), (..., T, 4)."""
         with torch.no_grad():
-            z = (quat_to_mat(quat) @ (self.object_points + self.com_local).T)[:, 2] + pos[:, 2:]
-            return z.amin(0) < self.table_z + margin
+            z = (quat_to_mat(quat) @ (self.object_points + self.com_local).T)[..., 2, :] + pos[..., 2:]
+            return z.amin(-2) < self.table_z + margin
 
     def rollout(self, hand_points: torch.Tensor, row: dict, pos0, quat0, vel0=None, angvel0=None,
                 wrench: torch.Tensor | None = None, cull: bool = True, share: int | None = None,
-                wrench_fn=None) -> dict:
+                wrench_fn=None, guess: tuple | None = None, lengths=None) -> dict:
         """Simulate the object through a hand point trajectory (T, P, 3) [world] under one curriculum row.
 
         Frame 0 is the given state; frames t -> t+1 take `substeps` substeps with hand points linearly interpolated.
+        Batched: hand_points (B, T, P, 3) with pos0 (B, 3), quat0 (B, 4), vel0 / angvel0 (B, 3), wrench (B, T-1, 6)
+        are B independent rollouts stepped frame by frame together; lengths (B,) ends rollout b at frame lengths[b]-1
+        (its later poses repeat that one's).
         wrench (T-1, 6): an extra world force / torque about the centre of mass per frame (residual physics).
-        wrench_fn(t, state, hand_t, hand_t1) -> (6,): another one, computed (differentiably) from frame t's state
-        and the simulated hand points (P', 3) at frames t and t+1, added to wrench[t].
-        cull (with autograd on): only hand points within d_c + 20 smoothing widths of the object, and hull points
-        within 1 cm of the table, enter the differentiable pass (the others' forces are < k e^-20, i.e. the result
-        is the same): chosen on the previous rollout's trajectory (or a no-grad pass), then checked on this one's
-        and the pass redone with more points if one was missed.
+        wrench_fn(t, state, members) -> (len(members), 6): another one, computed (differentiably) from frame t's
+        states x (A, 3), q (A, 4), vw (A, 6) of the batch members (indices) still running, added to their wrench[t].
+        cull: only hand points within d_c + 20 smoothing widths of the object, and hull points within 1 cm of the
+        table, enter the pass that counts (the others' forces are < k e^-20, i.e. the result is the same), per
+        batch member: chosen along `guess` (pos, quat trajectories shaped like the output), else the previous
+        culled rollout's trajectory, else a full no-grad pass, CULL_SLACK to spare; then checked on this rollout's,
+        and the members that missed a point redone with more. Without a guess it runs only with autograd on (a
+        no-grad full pass costs what the guess pass would).
         share: the point count the stiffness is shared over (default P; the culled pass keeps the full P).
         Returns pos (T,3), quat (T,4) of the mesh frame, the final state, hand_keep (the indices of the hand points
-        simulated: every point that can touch the object) and points_simulated (with the table's, when culled)."""
-        T, P = hand_points.shape[:2]
-        hand_points = hand_points.to(torch.float64)
-        if cull and torch.is_grad_enabled() and P:
-            margin, guess = row["d_c"] + 20 / self.beta, self._guess
-            if guess is None or len(guess[0]) != T:
+        simulated: every point that can touch the object) and points_simulated (with the table's, when culled);
+        batched: (B, ...) poses and one state, hand_keep and points_simulated per member."""
+        batched = hand_points.dim() == 4
+        f64 = torch.float64
+
+        def batch(a):  # every input with a leading batch axis
+            if a is None:
+                return None
+            a = torch.as_tensor(a, dtype=f64)
+            return a if batched else a[None]
+
+        hand_points = batch(hand_points)
+        pos0, quat0, vel0, angvel0, wrench = (batch(a) for a in (pos0, quat0, vel0, angvel0, wrench))
+        if guess is not None and not batched:
+            guess = tuple(g[None] for g in guess)
+        B, T, P = hand_points.shape[:3]
+        lengths = [T] * B if lengths is None else [int(n) for n in lengths]
+        args = (row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), wrench_fn, lengths)
+        everyone = list(range(B))
+        if cull and P and (torch.is_grad_enabled() or guess is not None):
+            margin = row["d_c"] + 20 / self.beta
+            if guess is None and self._guess is not None and self._guess[0].shape == (B, T, 3):
+                guess = self._guess
+            if guess is None:
                 with torch.no_grad():
-                    out = self.rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, False, share, wrench_fn)
+                    out = self._rollout(everyone, hand_points, None, None, *args)
                 guess = (out["pos"], out["quat"])
-            keep = torch.zeros(P, dtype=torch.bool)
-            tkeep = torch.zeros(len(self.object_points), dtype=torch.bool)
-            for _ in range(4):
-                need = self.min_sdf(hand_points, *guess) < margin
-                tneed = self._table_near(*guess, 0.01) if self.table_z is not None else tkeep
-                if keep.any() and not (need & ~keep).any() and not (tneed & ~tkeep).any():
+            guess = tuple(g.detach().clone() for g in guess)
+            keep = torch.zeros(B, P, dtype=torch.bool)
+            tkeep = torch.zeros(B, len(self.object_points), dtype=torch.bool)
+            has_table = self.table_z is not None
+            pos, quat, states, todo = [None] * B, [None] * B, [None] * B, everyone
+            for _ in range(4):  # chosen with CULL_SLACK to spare, checked without; redone only where one was missed
+                keep[todo] |= self.min_sdf(hand_points[todo], guess[0][todo], guess[1][todo]) < margin + CULL_SLACK
+                if has_table:
+                    tkeep[todo] |= self._table_near(guess[0][todo], guess[1][todo], 0.01 + CULL_SLACK)
+                out = self._rollout(todo, hand_points, keep, tkeep, *args)
+                for j, b in enumerate(todo):
+                    pos[b], quat[b], states[b] = out["pos"][j], out["quat"][j], out["state"][j]
+                guess[0][todo], guess[1][todo] = out["pos"].detach(), out["quat"].detach()
+                missed = ((self.min_sdf(hand_points[todo], guess[0][todo], guess[1][todo]) < margin)
+                          & ~keep[todo]).any(1)
+                if has_table:
+                    missed |= (self._table_near(guess[0][todo], guess[1][todo], 0.01) & ~tkeep[todo]).any(1)
+                todo = [b for b, m in zip(todo, missed.tolist(), strict=True) if m]
+                if not todo:
                     break
-                keep, tkeep = keep | need, tkeep | tneed
-                out = self._rollout(hand_points[:, keep], row, pos0, quat0, vel0, angvel0, wrench, share or P, tkeep,
-                                    wrench_fn)
-                guess = (out["pos"].detach(), out["quat"].detach())
             self._guess = guess
-            out["points_simulated"] = int(keep.sum()) + int(tkeep.sum())
-            out["hand_keep"] = torch.nonzero(keep).squeeze(1)
-            return out
-        out = self._rollout(hand_points, row, pos0, quat0, vel0, angvel0, wrench, share or max(P, 1), None, wrench_fn)
-        out["hand_keep"] = torch.arange(P)
+            out = dict(pos=torch.stack(pos), quat=torch.stack(quat), state=states,
+                       points_simulated=(keep.sum(1) + tkeep.sum(1)).tolist(),
+                       hand_keep=[torch.nonzero(k).squeeze(1) for k in keep])
+        else:
+            out = self._rollout(everyone, hand_points, None, None, *args)
+            out["hand_keep"] = [torch.arange(P)] * B
+        if not batched:
+            out = {k: v[0] for k, v in out.items()}
         return out
 
-    def _rollout(self, hand_points, row, pos0, quat0, vel0, angvel0, wrench, share, table_keep, wrench_fn) -> dict:
-        T, P = hand_points.shape[:2]
-        params = self._point_params(row, P, share, table_keep)
+    def _rollout(self, members, hand_points, keep, table_keep, row, pos0, quat0, vel0, angvel0, wrench, share,
+                 wrench_fn, lengths) -> dict:
+        """The batch members `members` (indices into every batched argument) of rollout(), each with its kept
+        points; poses (len(members), T, ...)."""
+        T = hand_points.shape[1]
         S = self.S()
-        state = self.init_state(pos0, quat0, vel0, angvel0, P, params.obj.shape[1])
-        frames = hand_points.unbind(0)  # one autograd node for all frames' slices
-        xs, qs = [state["x"]], [state["q"]]
+        params, states, frames = {}, {}, {}
+        for b in members:
+            pts = hand_points[b] if keep is None else hand_points[b][:, keep[b]]
+            params[b] = self._point_params(row, pts.shape[1], share, None if table_keep is None else table_keep[b])
+            states[b] = self.init_state(pos0[b], quat0[b], None if vel0 is None else vel0[b],
+                                        None if angvel0 is None else angvel0[b], pts.shape[1], params[b].obj.shape[1])
+            frames[b] = pts.unbind(0)  # one autograd node for all frames' slices
+        xs, qs = {b: [states[b]["x"]] for b in members}, {b: [states[b]["q"]] for b in members}
         for t in range(T - 1):
-            wr = None if wrench is None else wrench[t]
+            running = [b for b in members if t < lengths[b] - 1]
+            if not running:
+                break
+            wr = [None if wrench is None else wrench[b, t] for b in running]
             if wrench_fn is not None:
-                wr = wrench_fn(t, state, frames[t], frames[t + 1]) + (0 if wr is None else wr)
-            state = self.step(state, frames[t], frames[t + 1], params, S, wr)
-            xs.append(state["x"])
-            qs.append(state["q"])
-        pos, quat = self.pose(dict(x=torch.stack(xs), q=torch.stack(qs)))
-        return dict(pos=pos, quat=quat, state=state)
+                now = {k: torch.stack([states[b][k] for b in running]) for k in ("x", "q", "vw")}
+                wr = [e if w is None else e + w for e, w in zip(wrench_fn(t, now, running).unbind(0), wr, strict=True)]
+            for b, w in zip(running, wr, strict=True):
+                states[b] = self.step(states[b], frames[b][t], frames[b][t + 1], params[b], S, w)
+                xs[b].append(states[b]["x"])
+                qs[b].append(states[b]["q"])
+        x = torch.stack([torch.stack(xs[b] + xs[b][-1:] * (T - len(xs[b]))) for b in members])
+        q = torch.stack([torch.stack(qs[b] + qs[b][-1:] * (T - len(qs[b]))) for b in members])
+        pos, quat = self.pose(dict(x=x, q=q))
+        return dict(pos=pos, quat=quat, state=[states[b] for b in members])
 
 
 def object_loss(pos: torch.Tensor, quat: torch.Tensor, ref_pos: torch.Tensor, ref_quat: torch.Tensor) -> torch.Tensor:

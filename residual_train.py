@@ -44,6 +44,13 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   25 % / 20 %, against 12 / 7, 20 / -6, 15 / 15, -1 / 1 and 5 / 15 % at the old default (2 x 100 fps steps, lr 1e-3);
   stage 3 86-135 s with two runs sharing the machine. Residual wrench bounded at RESIDUAL_LIMIT
   m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
+- Batching: the world-model fit's teacher-forced chunks of a window, and all held-out windows, roll out as one batch
+  of the quasi simulator (frame by frame together: one residual-network call per frame for all of them, fixed
+  shapes, contacts and regions as masks), and the contact sees only the hand points that can touch, per chunk
+  (QuasiSim.rollout's culling, guessed along the recording). `bash sweeps/bench_residual.sh batching`, TACO Shadow,
+  against the one-at-a-time code of 40236e8 in the same process: training window 0.217 -> 0.085 s (2.6x), 30
+  held-out windows 1.51 -> 0.88 s (1.7x), the same held-out loss to 1e-12. Stage 3 at the defaults, TACO Shadow
+  (b19's transfer), alone on the machine: 219 -> 123 s (fit 198 -> 93 s).
 - Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
   q_{t+1} in the target simulator), since the target simulator gives no gradients. On top of it a fixed grip
   (--grip, CorrectedSim.grip): the quasi simulator's contact acts from d_c before the surface, the target's only at
@@ -1024,31 +1031,45 @@ class PointNet(torch.nn.Module):
 
 
 @torch.no_grad()
-def sample_region(points: torch.Tensor, centre: torch.Tensor, radius: float, k: int, method: str = "fps"):
-    """Per region c: up to k of `points` (N, 3) within `radius` of centre[c] (C, 3), by farthest point sampling
-    started at the point nearest the centre (fps) or the k nearest (knn). Returns indices (C, k), validity (C, k)."""
-    d_c = torch.cdist(centre, points)  # (C, N)
+def sample_region(points: torch.Tensor, centre: torch.Tensor, radius: float, k: int, method: str = "fps",
+                  candidates: torch.Tensor | None = None):
+    """Per batch member b and region c: up to k of points[b] (B, N, 3) (those marked in candidates (B, N), default
+    all) within `radius` of centre[b, c] (B, C, 3), by farthest point sampling started at the point nearest the
+    centre (fps) or the k nearest (knn). Returns indices into N (B, C, k) and their validity (B, C, k)."""
+    B, C, N = len(centre), centre.shape[1], points.shape[1]
+    if N == 0:
+        return torch.zeros(B, C, k, dtype=torch.long), torch.zeros(B, C, k, dtype=torch.bool)
+    d_c = torch.cdist(centre, points)  # (B, C, N)
     inside = d_c <= radius
-    if method == "knn" or k >= points.shape[0]:
-        kk = min(k, points.shape[0])
-        dist, idx = d_c.topk(kk, dim=1, largest=False)
-        valid = dist <= radius
+    if candidates is not None:
+        inside &= candidates[:, None]
+    if method == "knn" or k >= N:
+        kk = min(k, N)
+        dist, idx = torch.where(inside, d_c, torch.full_like(d_c, np.inf)).topk(kk, dim=-1, largest=False)
+        valid = torch.isfinite(dist)
         if kk < k:
-            idx = torch.cat([idx, idx[:, :1].expand(-1, k - kk)], 1)
-            valid = torch.cat([valid, torch.zeros(len(idx), k - kk, dtype=torch.bool)], 1)
+            idx = torch.cat([idx, idx[..., :1].expand(-1, -1, k - kk)], -1)
+            valid = torch.cat([valid, torch.zeros(B, C, k - kk, dtype=torch.bool)], -1)
         return idx, valid
-    C = len(centre)
-    idx = torch.zeros(C, k, dtype=torch.long)
-    valid = torch.zeros(C, k, dtype=torch.bool)
+    idx = torch.zeros(B, C, k, dtype=torch.long)
+    valid = torch.zeros(B, C, k, dtype=torch.bool)
     cur = torch.where(inside, d_c, torch.full_like(d_c, np.inf)).argmin(-1)
     dmin = torch.where(inside, torch.full_like(d_c, np.inf), torch.full_like(d_c, -1.0))
     for i in range(k):
-        ok = dmin.gather(1, cur[:, None]).squeeze(1) > 0
-        idx[:, i], valid[:, i] = cur, ok
-        dmin = torch.minimum(dmin, torch.where(inside, (points[None] - points[cur][:, None]).norm(dim=-1), dmin))
-        dmin.scatter_(1, cur[:, None], -1.0)
+        ok = dmin.gather(-1, cur[..., None]).squeeze(-1) > 0
+        idx[..., i], valid[..., i] = cur, ok
+        p_cur = points.gather(1, cur[..., None].expand(-1, -1, 3))  # (B, C, 3)
+        dmin = torch.minimum(dmin, torch.where(inside, (points[:, None] - p_cur[:, :, None]).norm(dim=-1), dmin))
+        dmin.scatter_(-1, cur[..., None], -1.0)
         cur = dmin.argmax(-1)
     return idx, valid
+
+
+def _take(a: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Per batch member rows of a (B, N, F) at idx (B, ...) -> (B, ..., F); zeros where a has no rows (N = 0)."""
+    if a.shape[1] == 0:
+        return torch.zeros(*idx.shape, a.shape[-1], dtype=a.dtype)
+    return a[torch.arange(len(a)).reshape(-1, *([1] * (idx.dim() - 1))), idx]
 
 
 class ResidualPhysics(torch.nn.Module):
@@ -1057,7 +1078,8 @@ class ResidualPhysics(torch.nn.Module):
     contact, velocity relative to the object, object normal), a global network a wrench on the object's centre of
     mass from the global contact region plus the object's own velocity, gravity direction and height above the
     table (ours: lets it also correct table contact and damping). Everything in the object's axes, so the networks
-    see the same contact the same way wherever the object is. Output scaled by m*g (force) and m*g*5 cm (torque)."""
+    see the same contact the same way wherever the object is. Output scaled by m*g (force) and m*g*5 cm (torque).
+    Batched over states (teacher-forced chunks, held-out windows): fixed shapes, contacts and regions as masks."""
 
     def __init__(self, cfg: ResidualConfig, force_scale: float):
         super().__init__()
@@ -1069,67 +1091,72 @@ class ResidualPhysics(torch.nn.Module):
         self.glob = PointNet(in_dim, cfg.point_hidden, 10, cfg.head_hidden, 6)
 
     def forward(self, qs, state: dict, hand: torch.Tensor, hand_vel: torch.Tensor) -> torch.Tensor:
-        """World wrench (6,) = force, torque about the centre of mass, for the state and hand points (P, 3)."""
+        """World wrenches (B, 6) = force, torque about the centre of mass, for B states (x (B, 3), q (B, 4),
+        vw (B, 6)) and their hand points and velocities (B, P, 3)."""
         cfg, dt = self.cfg, hand.dtype
-        x, q, v, w = state["x"], state["q"], state["vw"][:3], state["vw"][3:]
-        R = qt.quat_to_mat(q)
-        rh = (hand - x) @ R
-        vh = (hand_vel - v - torch.cross(w.expand_as(hand), hand - x, dim=-1)) @ R
-        d, n = qs.sdf_lookup(rh + qs.com_local)
+        B, P = hand.shape[:2]
+        x, v, w = state["x"], state["vw"][:, :3], state["vw"][:, 3:]
+        R = qt.quat_to_mat(state["q"])  # (B, 3, 3)
+        rel = hand - x[:, None]
+        rh = rel @ R
+        vh = (hand_vel - v[:, None] - torch.cross(w[:, None].expand_as(rel), rel, dim=-1)) @ R
+        d, n = qs.sdf_lookup((rh + qs.com_local).reshape(-1, 3))
+        d, n = d.reshape(B, P), n.reshape(B, P, 3)
         ro = qs.object_points
         if not hasattr(self, "_obj_normal") or len(self._obj_normal) != len(ro):
             self._obj_normal = qs.sdf_lookup(ro + qs.com_local)[1].detach()
-        no, vo = self._obj_normal.to(dt), torch.zeros_like(ro)
-        zeros_h = torch.zeros_like(rh)
-        force = torch.zeros(3, dtype=dt)
-        torque = torch.zeros(3, dtype=dt)
-        near = torch.nonzero(d.detach() < cfg.contact_radius).squeeze(1)
-        if len(near):
-            near = near[torch.argsort(d.detach()[near])[:cfg.max_contacts]]
-            pc = rh[near]
+        no = self._obj_normal.to(dt)
+        ro_b, no_b = ro[None].expand(B, -1, -1), no[None].expand(B, -1, -1)
+        zeros_o, zeros_h = torch.zeros_like(ro_b), torch.zeros_like(rh)
+        force = torch.zeros(B, 3, dtype=dt)
+        torque = torch.zeros(B, 3, dtype=dt)
+        dd = d.detach()
+        # local regions around the deepest hand points within contact_radius, up to max_contacts per state, as many
+        # for every state as the one with the most has (the others' extra ones weigh 0)
+        C = min(cfg.max_contacts, int((dd < cfg.contact_radius).sum(1).max())) if P else 0
+        near = (-dd).topk(C, dim=1).indices  # (B, C)
+        is_contact = dd.gather(1, near) < cfg.contact_radius
+        if C:
+            pc = _take(rh, near)
             ih, mh = sample_region(rh.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
-            io, mo = sample_region(ro.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
-            types = torch.cat([torch.zeros_like(ih), torch.ones_like(io)], 1)
-            pos = torch.cat([rh[ih], ro[io]], 1)
-            vel = torch.cat([vh[ih], vo[io]], 1)
-            nrm = torch.cat([zeros_h[ih], no[io]], 1)
-            feats = torch.cat([self.embed(types), (pos - pc[:, None]) / cfg.local_radius, vel / VEL_SCALE, nrm], -1)
-            extra = torch.cat([d[near, None] / cfg.contact_radius, n[near], vh[near] / VEL_SCALE], -1)
-            weight = ((cfg.contact_radius - d[near]) / cfg.contact_radius).clamp(0, 1)[:, None]
-            f = self.local(feats, torch.cat([mh, mo], 1), extra) * self.force_scale * weight
-            force = force + f.sum(0)
-            torque = torque + torch.cross(pc, f, dim=-1).sum(0)
-        # global region: object points near any contact, hand points near the object
-        g_hand = torch.nonzero(d.detach() < cfg.global_radius).squeeze(1)
-        centre = torch.zeros(1, 3, dtype=dt)
-        if len(near):
-            dist_o = torch.cdist(ro.detach(), rh.detach()[near]).amin(1)
-            o_in = dist_o <= cfg.global_radius
-        else:
-            o_in = torch.zeros(len(ro), dtype=torch.bool)
-        gh_idx, gh_ok = sample_region(rh.detach()[g_hand], centre, np.inf, cfg.global_points, cfg.sampling) \
-            if len(g_hand) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
-        gh_idx = g_hand[gh_idx] if len(g_hand) else gh_idx
-        o_sel = torch.nonzero(o_in).squeeze(1)
-        go_idx, go_ok = sample_region(ro.detach()[o_sel], centre, np.inf, cfg.global_points, cfg.sampling) \
-            if len(o_sel) else (torch.zeros(1, 1, dtype=torch.long), torch.zeros(1, 1, dtype=torch.bool))
-        go_idx = o_sel[go_idx] if len(o_sel) else go_idx
-        types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], 1)
-
-        def hand_part(a):  # no hand points at all (culled away): a masked-out placeholder region
-            return a[gh_idx] if len(a) else torch.zeros(*gh_idx.shape, 3, dtype=dt)
-
-        pos = torch.cat([hand_part(rh), ro[go_idx]], 1)
-        vel = torch.cat([hand_part(vh), vo[go_idx]], 1)
-        nrm = torch.cat([hand_part(zeros_h), no[go_idx]], 1)
+            io, mo = sample_region(ro_b.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
+            types = torch.cat([torch.zeros_like(ih), torch.ones_like(io)], -1)
+            pos = torch.cat([_take(rh, ih), _take(ro_b, io)], -2)
+            vel = torch.cat([_take(vh, ih), _take(zeros_o, io)], -2)
+            nrm = torch.cat([_take(zeros_h, ih), _take(no_b, io)], -2)
+            feats = torch.cat([self.embed(types), (pos - pc[..., None, :]) / cfg.local_radius, vel / VEL_SCALE,
+                               nrm], -1)
+            d_near = d.gather(1, near)
+            extra = torch.cat([d_near[..., None] / cfg.contact_radius, _take(n, near), _take(vh, near) / VEL_SCALE],
+                              -1)
+            weight = ((cfg.contact_radius - d_near) / cfg.contact_radius).clamp(0, 1)[..., None]
+            f = self.local(feats, torch.cat([mh, mo], -1), extra) * self.force_scale * weight
+            force = force + f.sum(1)
+            torque = torque + torch.cross(pc, f, dim=-1).sum(1)
+        # global region: object points near any contact, hand points near the object (the nearest to the centre)
+        centre = torch.zeros(B, 1, 3, dtype=dt)
+        o_in = torch.zeros(B, len(ro), dtype=torch.bool)
+        if C:
+            dist_o = torch.cdist(ro_b.detach(), pc.detach())
+            dist_o = torch.where(is_contact[:, None], dist_o, torch.full_like(dist_o, np.inf))
+            o_in = dist_o.amin(-1) <= cfg.global_radius
+        gh_idx, gh_ok = sample_region(rh.detach(), centre, np.inf, cfg.global_points, cfg.sampling,
+                                      dd < cfg.global_radius)
+        go_idx, go_ok = sample_region(ro_b.detach(), centre, np.inf, cfg.global_points, cfg.sampling, o_in)
+        types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], -1)
+        pos = torch.cat([_take(rh, gh_idx), _take(ro_b, go_idx)], -2)
+        vel = torch.cat([_take(vh, gh_idx), _take(zeros_o, go_idx)], -2)
+        nrm = torch.cat([_take(zeros_h, gh_idx), _take(no_b, go_idx)], -2)
         feats = torch.cat([self.embed(types), pos / cfg.global_radius, vel / VEL_SCALE, nrm], -1)
-        gap = (x[2] + (ro @ R.T)[:, 2].min() - qs.table_z) if qs.table_z is not None else torch.zeros((), dtype=dt)
-        extra = torch.cat([v @ R / VEL_SCALE, w @ R, R[2] * -1.0, (gap / cfg.global_radius)[None]])[None]
-        g = self.glob(feats, torch.cat([gh_ok, go_ok], 1), extra)[0]
-        force = force + g[:3] * self.force_scale
-        torque = torque + g[3:] * self.torque_scale
-        return torch.cat([R @ soft_limit(force, RESIDUAL_LIMIT * self.force_scale),
-                          R @ soft_limit(torque, RESIDUAL_LIMIT * self.torque_scale)])
+        gap = (x[:, 2] + (ro @ R.transpose(-1, -2))[..., 2].amin(-1) - qs.table_z) if qs.table_z is not None \
+            else torch.zeros(B, dtype=dt)
+        body_v, body_w = (v[:, None] @ R)[:, 0], (w[:, None] @ R)[:, 0]
+        extra = torch.cat([body_v / VEL_SCALE, body_w, -R[:, 2], (gap / cfg.global_radius)[:, None]], -1)[:, None]
+        g = self.glob(feats, torch.cat([gh_ok, go_ok], -1), extra)[:, 0]
+        force = force + g[:, :3] * self.force_scale
+        torque = torque + g[:, 3:] * self.torque_scale
+        return torch.cat([(R @ soft_limit(force, RESIDUAL_LIMIT * self.force_scale)[..., None])[..., 0],
+                          (R @ soft_limit(torque, RESIDUAL_LIMIT * self.torque_scale)[..., None])[..., 0]], -1)
 
 
 # Bound of the residual wrench, in units of m g (force) and m g 5 cm (torque): a free per-frame wrench of <= 2 m g
@@ -1141,7 +1168,7 @@ RESIDUAL_LIMIT = 2.0
 def soft_limit(x: torch.Tensor, limit: float) -> torch.Tensor:
     """x scaled to norm limit * tanh(|x| / limit): the identity near 0 (zero-initialised networks start as the
     analytic simulator with the same gradients), never above limit."""
-    n = x.norm().clamp(min=1e-12)
+    n = x.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     return x * (limit * torch.tanh(n / limit) / n)
 
 
@@ -1195,21 +1222,21 @@ class CorrectedSim(torch.nn.Module):
             return torch.where(ct.actuated >= ROOT_DOF, tau / ct.ctrl_gain, out)
 
     def rollout(self, hand_points, row=None, pos0=None, quat0=None, vel0=None, angvel0=None, wrench=None,
-                use_residual: bool = True, share: int | None = None) -> dict:
-        """QuasiSim.rollout with every given point simulated (callers pass the subset that can matter) and the
-        residual wrench recomputed from the state at each frame; share: the point count the contact stiffness is
-        shared over when hand_points is such a subset. Also returns the wrench applied per frame (T-1, 6)."""
-        residuals = []
+                use_residual: bool = True, share: int | None = None, guess: tuple | None = None, lengths=None) -> dict:
+        """QuasiSim.rollout (one trajectory or a batch) with the residual wrench recomputed from the state at each
+        frame. The networks see every given hand point (callers pass the ones that can matter to them: within the
+        global region of the object), the contact only those that can touch (QuasiSim.rollout's culling, along
+        `guess` when given); share: the point count the contact stiffness is shared over when hand_points is such
+        a subset."""
+        pts = hand_points.to(torch.float64)
+        batched = pts.dim() == 4
 
-        def residual(t, state, h0, h1):
-            residuals.append(self.residual(self.qs, state, h0, (h1 - h0) * self.qs.fps))
-            return residuals[-1]
+        def residual(t, state, members):
+            h0, h1 = (pts[members, t], pts[members, t + 1]) if batched else (pts[None, t], pts[None, t + 1])
+            return self.residual(self.qs, state, h0, (h1 - h0) * self.qs.fps)
 
-        out = self.qs.rollout(hand_points, self.row if row is None else row, pos0, quat0, vel0, angvel0, wrench,
-                              cull=False, share=share, wrench_fn=residual if use_residual else None)
-        applied = torch.stack(residuals) if residuals else torch.zeros(len(hand_points) - 1, 6, dtype=torch.float64)
-        out["wrench"] = applied if wrench is None else applied + wrench
-        return out
+        return self.qs.rollout(pts, self.row if row is None else row, pos0, quat0, vel0, angvel0, wrench, share=share,
+                               wrench_fn=residual if use_residual else None, guess=guess, lengths=lengths)
 
 
 # ==== CONTROL TRANSFORMATION ====
@@ -1314,33 +1341,38 @@ def near_points(st: Stage3, pts: torch.Tensor, pos: torch.Tensor, quat: torch.Te
     return torch.nonzero(near).squeeze(1)
 
 
-def world_model_loss(st: Stage3, states: np.ndarray, t0: int, length: int, use_residual=True):
-    """Roll the corrected quasi simulator through a buffer window (recorded hand motion, initial object state) and
-    compare the object's trajectory. Returns (loss, translation error cm (L+1,), rotation error deg (L+1,), wrench)."""
+def world_model_loss(st: Stage3, windows: list, length: int, use_residual=True, reset_every: int = 0):
+    """Roll the corrected quasi simulator through buffer windows (recorded hand motion, initial object state): for
+    each (states, t0) of `windows`, `length` frames of trajectory `states` from frame t0, all as one batch; compare
+    the object's trajectory with the recorded one. reset_every > 0 (teacher forcing): each window restarts from the
+    recorded object state every this many frames, its chunks batched too (why: through the stiff contact a rollout's
+    gradient grows with its length, per-window norms 1e-3 .. 1e3 over 3 frames, .. 1e6 over 19, and where the
+    analytic simulator drops a held object it tumbles it chaotically; over a few frames the same error is a plain,
+    learnable fall). Returns the loss (per window the chunks' mean losses over their frames, weighted by their frame
+    counts; mean over windows), per chunk (= per window without teacher forcing) the translation error cm and
+    rotation error deg (chunks, chunk length + 1), and the rollout."""
     nq = st.sim.nq_hand
-    w = torch.as_tensor(states[t0:t0 + length + 1], dtype=torch.float64)
-    q = w[:, :nq]
-    pos, quat, vel, angvel = w[:, nq:nq + 3], w[:, nq + 3:nq + 7], w[:, nq + 7:nq + 10], w[:, nq + 10:nq + 13]
+    k = reset_every if reset_every > 0 else length
+    chunks = [(s, t, min(k, t0 + length - t)) for s, t0 in windows for t in range(t0, t0 + length, k)]
+    frames = torch.as_tensor(np.stack([s[t:t + k + 1] if t + k < len(s) else
+                                       np.concatenate([s[t:], s[-1:].repeat(t + k + 1 - len(s), 0)])
+                                       for s, t, _ in chunks]), dtype=torch.float64)  # (B, k + 1, state)
+    q = frames[..., :nq]
+    pos, quat = frames[..., nq:nq + 3], frames[..., nq + 3:nq + 7]
+    vel, angvel = frames[:, 0, nq + 7:nq + 10], frames[:, 0, nq + 10:nq + 13]
     with torch.no_grad():
-        pts = st.fk.transform_points(q, st.point_body, st.point_local)
-        keep = near_points(st, pts, pos, quat)
-    out = st.corrected.rollout(pts[:, keep], st.row, pos[0], quat[0], vel[0], angvel[0], use_residual=use_residual,
-                               share=pts.shape[1])
+        pts = st.fk.transform_points(q.reshape(-1, nq), st.point_body, st.point_local).reshape(*q.shape[:2], -1, 3)
+        keep = near_points(st, pts.flatten(0, 1), pos.flatten(0, 1), quat.flatten(0, 1))
+    lengths = [n + 1 for _, _, n in chunks]
+    out = st.corrected.rollout(pts[:, :, keep], st.row, pos[:, 0], quat[:, 0], vel, angvel, use_residual=use_residual,
+                               share=pts.shape[2], guess=(pos, quat), lengths=lengths)
+    valid = torch.arange(k + 1)[None] < torch.as_tensor(lengths)[:, None]
     dp = (out["pos"] - pos).norm(dim=-1)
     rot_l, rot_deg = _quat_err(out["quat"], quat)
-    loss = ((dp / 0.01) ** 2).mean() + (rot_l / np.deg2rad(5.0) ** 2).mean()
+    per_frame = torch.where(valid, (dp / 0.01) ** 2 + rot_l / np.deg2rad(5.0) ** 2, torch.zeros_like(dp))
+    weight = torch.as_tensor([n for _, _, n in chunks], dtype=torch.float64) / length
+    loss = (per_frame.sum(1) / valid.sum(1) * weight).sum() / len(windows)
     return loss, 100 * dp.detach(), rot_deg, out
-
-
-def window_loss(st: Stage3, states: np.ndarray, t0: int, length: int, reset_every: int = 3) -> torch.Tensor:
-    """world_model_loss of a training window with teacher forcing: the quasi simulator's object state restarts from
-    the buffer's every `reset_every` frames (0: one rollout through the whole window), chunk losses weighted by
-    their frame counts. Why: through the stiff contact a rollout's gradient grows with its length (per-window norms
-    1e-3 .. 1e3 over 3 frames, .. 1e6 over 19), and where the analytic simulator drops a held object it tumbles it
-    chaotically; over a few frames the same error is a plain, learnable fall."""
-    k = reset_every if reset_every > 0 else length
-    chunks = [(t, min(k, t0 + length - t)) for t in range(t0, t0 + length, k)]
-    return sum(world_model_loss(st, states, t, n)[0] * n for t, n in chunks) / length
 
 
 GRAD_NORMS = ("unit", "clip")
@@ -1361,7 +1393,7 @@ def normalise_grads(params: list, how: str) -> float:
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
                     val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit",
                     val_rollouts: int = 3) -> dict:
-    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (window_loss,
+    """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (world_model_loss,
     teacher forcing every reset_every frames; gradients normalised per window, normalise_grads), with early
     stopping: the newest val_rollouts buffer trajectories are held out (while others remain to train on) and the
     networks keep the state with the lowest loss on their val_length-frame windows (free rollouts, as the held-out
@@ -1377,10 +1409,10 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
            for t in range(0, len(buf.ctrls[i]) - val_len + 1, max(1, val_len // 2))]
     params = [p for g in opt.param_groups for p in g["params"]]
 
-    def val_loss():
+    def val_loss():  # mean over the held-out windows, as one batch
         with torch.no_grad():
             try:
-                return float(np.mean([world_model_loss(st, states, t, val_len)[0].item() for states, t in val]))
+                return world_model_loss(st, val, val_len)[0].item()
             except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
                 return float("inf")
 
@@ -1393,7 +1425,7 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
         i, t0 = train[rng.integers(len(train))]
         n = min(length, len(buf.ctrls[i]) - t0)
         try:
-            loss = window_loss(st, buf.states[i], t0, n, reset_every)
+            loss = world_model_loss(st, [(buf.states[i], t0)], n, reset_every=reset_every)[0]
         except FloatingPointError:  # a window the current networks blow up: skipped (counted), the fit goes on
             skipped += 1
             continue
@@ -1537,45 +1569,53 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
     simulator alone (its identified S; and transfer.pt's S0 when given) and with the residual networks, and the
     seed's Fig. 7 shares of the predicted motion that come from the residual (rotation angle, translation, mean
     vertex displacement) relative to the same simulator's analytic part."""
-    rows, diverged = [], 0
+    rows = []
     verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
     S_fit = {k: v.detach().clone() for k, v in st.qs.S().items()}
+
+    def predict(windows):
+        """Per window (states, t0), per model: translation error cm, rotation error deg (length + 1,), predicted
+        pos, quat. All windows as one batch; one by one where one diverges (those are left out)."""
+        try:
+            models = {}
+            for name, S, corrected in (("S0", S0, False), ("analytic", S_fit, False), ("residual", S_fit, True)):
+                if S is not None:
+                    st.qs.set_S(S)
+                    _, trans, rot, out = world_model_loss(st, windows, length, use_residual=corrected)
+                    models[name] = (trans, rot, out["pos"], out["quat"])
+            return [{name: tuple(a[j] for a in m) for name, m in models.items()} for j in range(len(windows))]
+        except FloatingPointError:
+            return [] if len(windows) == 1 else [p for w in windows for p in predict([w])]
+        finally:
+            st.qs.set_S(S_fit)
+
+    def angle(R):
+        return float(torch.rad2deg(torch.arccos(((torch.trace(R) - 1) / 2).clamp(-1, 1))))
+
+    windows = [(s, t0) for s in states for t0 in range(0, len(s) - length, stride)]
     with torch.no_grad():
-        for s in states:
-            for t0 in range(0, len(s) - length, stride):
-                extra = {}
-                try:
-                    if S0 is not None:
-                        st.qs.set_S(S0)
-                        _, t0a, r0a, _ = world_model_loss(st, s, t0, length, use_residual=False)
-                        extra = dict(trans_analytic_S0_cm=float(t0a[-1]), rot_analytic_S0_deg=float(r0a[-1]))
-                    st.qs.set_S(S_fit)
-                    _, ta, ra, oa = world_model_loss(st, s, t0, length, use_residual=False)
-                    _, tr, rr, orr = world_model_loss(st, s, t0, length, use_residual=True)
-                except FloatingPointError:  # counted and reported, not averaged in
-                    st.qs.set_S(S_fit)
-                    diverged += 1
-                    continue
-                R0 = qt.quat_to_mat(orr["quat"][0])
-                Ra, Rt = qt.quat_to_mat(oa["quat"][-1]) @ R0.T, qt.quat_to_mat(orr["quat"][-1]) @ R0.T
-                p0 = orr["pos"][0]
-                ta_, tt_ = oa["pos"][-1] - p0, orr["pos"][-1] - p0
-                R_res = Rt @ Ra.T
-                t_res = tt_ - R_res @ ta_
-
-                def angle(R):
-                    return float(torch.rad2deg(torch.arccos(((torch.trace(R) - 1) / 2).clamp(-1, 1))))
-
-                v_init = verts @ R0.T + p0
-                v_a = verts @ (Ra @ R0).T + oa["pos"][-1]
-                v_t = verts @ (Rt @ R0).T + orr["pos"][-1]
-                p_tot = float((v_t - v_init).norm(dim=-1).mean())
-                p_res = float((v_t - v_a).norm(dim=-1).mean())
-                rows.append(dict(trans_analytic_cm=float(ta[-1]), trans_residual_cm=float(tr[-1]),
-                                 rot_analytic_deg=float(ra[-1]), rot_residual_deg=float(rr[-1]),
-                                 share_rot=angle(R_res) / max(angle(Rt), 1e-9),
-                                 share_trans=float(t_res.norm() / tt_.norm().clamp(min=1e-12)),
-                                 share_points=p_res / max(p_tot, 1e-12), **extra))
+        predicted = predict(windows) if windows else []
+        diverged = len(windows) - len(predicted)  # counted and reported, not averaged in
+        for w in predicted:
+            (ta, ra, pos_a, quat_a), (tr, rr, pos_r, quat_r) = w["analytic"], w["residual"]
+            extra = {} if S0 is None else dict(trans_analytic_S0_cm=float(w["S0"][0][-1]),
+                                               rot_analytic_S0_deg=float(w["S0"][1][-1]))
+            R0 = qt.quat_to_mat(quat_r[0])
+            Ra, Rt = qt.quat_to_mat(quat_a[-1]) @ R0.T, qt.quat_to_mat(quat_r[-1]) @ R0.T
+            p0 = pos_r[0]
+            ta_, tt_ = pos_a[-1] - p0, pos_r[-1] - p0
+            R_res = Rt @ Ra.T
+            t_res = tt_ - R_res @ ta_
+            v_init = verts @ R0.T + p0
+            v_a = verts @ (Ra @ R0).T + pos_a[-1]
+            v_t = verts @ (Rt @ R0).T + pos_r[-1]
+            p_tot = float((v_t - v_init).norm(dim=-1).mean())
+            p_res = float((v_t - v_a).norm(dim=-1).mean())
+            rows.append(dict(trans_analytic_cm=float(ta[-1]), trans_residual_cm=float(tr[-1]),
+                             rot_analytic_deg=float(ra[-1]), rot_residual_deg=float(rr[-1]),
+                             share_rot=angle(R_res) / max(angle(Rt), 1e-9),
+                             share_trans=float(t_res.norm() / tt_.norm().clamp(min=1e-12)),
+                             share_points=p_res / max(p_tot, 1e-12), **extra))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
     if rows:
         for kind in ("trans", "rot"):

@@ -13,9 +13,11 @@
 #   bash sweeps/bench_residual.sh aggregate    table -> runs/${PREFIX}_residual.{md,json}
 #   bash sweeps/bench_residual.sh threads      collection speed-up, 1 vs 2 threads
 #   bash sweeps/bench_residual.sh regions      one world-model training window, fps vs knn region sampling
+#   bash sweeps/bench_residual.sh batching     a training window (forward + backward) and the held-out check, this
+#                                              code (chunks / windows batched) vs commit $REF's (one at a time)
 # Env: HAND (default shadow), PREFIX (default bres), TRANSFER_PREFIX (default bench: reuses
 #      runs/${TRANSFER_PREFIX}__CLIP__HAND/transfer.pt when it exists, else runs quasisim_transfer.py),
-#      EXTRA (extra residual_train.py flags, e.g. "--lr 3e-3").
+#      EXTRA (extra residual_train.py flags, e.g. "--lr 3e-3"), REF (batching's reference commit, default 40236e8).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -95,11 +97,96 @@ wall = {}
 for method in ("fps", "knn", "fps", "knn"):  # interleaved: the machine is shared
     t = time.perf_counter()
     for i, t0 in windows:
-        rt.window_loss(stages[method], states[i], t0, base.window, base.reset_every).backward()
+        rt.world_model_loss(stages[method], [(states[i], t0)], base.window,
+                            reset_every=base.reset_every)[0].backward()
     wall.setdefault(method, []).append((time.perf_counter() - t) / len(windows))
 best = {m: min(v) for m, v in wall.items()}
 print(json.dumps({"windows": len(windows), "window_frames": base.window, "step_s_fps": best["fps"],
                   "step_s_knn": best["knn"], "speedup_knn_vs_fps": best["fps"] / best["knn"]}))
+EOF
+}
+
+batching() {
+  local tr="runs/${TRANSFER_PREFIX}__taco_017__${HAND}" ref="${REF:-40236e8}"
+  [[ -f "$tr/transfer.pt" ]] ||
+    python quasisim_transfer.py --demo "$DATA/taco/20231104_017.pkl" --frames 20:80 --hand "$HAND" \
+      --run-name "${tr#runs/}"
+  mkdir -p runs/bench_residual
+  git show "$ref:quasisim_transfer.py" > runs/bench_residual/quasisim_ref.py
+  git show "$ref:residual_train.py" > runs/bench_residual/residual_ref.py
+  python - "$tr/transfer.pt" "$ref" <<'EOF'
+import importlib.util, json, sys, time
+from dataclasses import asdict
+import numpy as np
+import torch
+import residual_train as rt
+
+torch.set_num_threads(1)
+
+
+def load(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# the reference stage 3 on the reference simulator: its `import quasisim_transfer` gets that one while it loads
+ours_qt = sys.modules["quasisim_transfer"]
+sys.modules["quasisim_transfer"] = load("quasisim_ref", "runs/bench_residual/quasisim_ref.py")
+rt_ref = load("residual_ref", "runs/bench_residual/residual_ref.py")
+sys.modules["quasisim_transfer"] = ours_qt
+stages = {}
+for name, mod in (("ours", rt), ("ref", rt_ref)):
+    args = mod.Args(transfer=sys.argv[1])
+    tr = mod.load_transfer(args.transfer)
+    demo = mod.demo_of(tr, args.transfer)
+    hand = mod.qt.load_hand(tr["hand"], **(tr.get("hand_params") or {}))
+    sim = mod.build_target_sim(hand, demo, "mujoco", q0=np.asarray(tr["robot_qpos"][0]),
+                               **mod.scene_physics(tr, asdict(args)))
+    torch.manual_seed(0)
+    stages[name] = mod.build_stage3(tr, hand, demo, sim, args)
+    if name == "ours":  # one buffer for both
+        ctrls = mod.exploration(np.asarray(tr["ctrl"], np.float64), 6, args.explore_std,
+                                mod.ctrl_scale_of(sim.model), np.random.default_rng(0))
+        states = mod.collect(sim, ctrls, 1)
+train = [(i, t0) for i in range(3) for t0 in (0, 20, 40)]
+L = args.eval_length
+val = [(states[i], t) for i in range(3, 6) for t in range(0, len(states[i]) - L, L // 2)]
+
+
+def ours():
+    st, t = stages["ours"], time.perf_counter()
+    for i, t0 in train:
+        rt.world_model_loss(st, [(states[i], t0)], args.window, reset_every=args.reset_every)[0].backward()
+    step = (time.perf_counter() - t) / len(train)
+    t = time.perf_counter()
+    with torch.no_grad():
+        loss = rt.world_model_loss(st, val, L)[0].item()
+    return step, time.perf_counter() - t, loss
+
+
+def ref():
+    st, t = stages["ref"], time.perf_counter()
+    for i, t0 in train:
+        rt_ref.window_loss(st, states[i], t0, args.window, args.reset_every).backward()
+    step = (time.perf_counter() - t) / len(train)
+    t = time.perf_counter()
+    with torch.no_grad():
+        loss = float(np.mean([rt_ref.world_model_loss(st, s, t0, L)[0].item() for s, t0 in val]))
+    return step, time.perf_counter() - t, loss
+
+
+wall = {}
+for name in ("ours", "ref", "ours", "ref"):  # interleaved: the machine is shared
+    wall.setdefault(name, []).append((ours if name == "ours" else ref)())
+best = {n: (min(r[0] for r in v), min(r[1] for r in v), v[-1][2]) for n, v in wall.items()}
+print(json.dumps({"ref": sys.argv[2], "train_window_s": best["ours"][0], "train_window_s_ref": best["ref"][0],
+                  "speedup_train": best["ref"][0] / best["ours"][0], "val_windows": len(val),
+                  "val_s": best["ours"][1], "val_s_ref": best["ref"][1],
+                  "speedup_val": best["ref"][1] / best["ours"][1],
+                  "val_loss": best["ours"][2], "val_loss_ref": best["ref"][2]}))
 EOF
 }
 
@@ -141,11 +228,13 @@ case "${1:-all}" in
   aggregate) aggregate ;;
   threads) threads ;;
   regions) regions ;;
+  batching) batching ;;
   all)
     if [[ -n "${SLURM_ARRAY_TASK_ID:-}" ]]; then job "$SLURM_ARRAY_TASK_ID"; exit; fi
     for k in $(seq 0 $((${#JOBS[@]} - 1))); do job "$k"; done
     threads
     regions
+    batching
     aggregate ;;
-  *) echo "usage: $0 [all|ids|job K|aggregate|threads|regions]" >&2; exit 2 ;;
+  *) echo "usage: $0 [all|ids|job K|aggregate|threads|regions|batching]" >&2; exit 2 ;;
 esac

@@ -204,6 +204,38 @@ def test_culling_changes_nothing():
     assert torch.allclose(ga, gb, atol=1e-10)
 
 
+def test_batched_rollout_is_its_members_alone():
+    """B rollouts stepped together (culled along a guess, ragged lengths, a batched wrench hook) give each member's
+    own rollout, gradients too; a member's frames after its length repeat its last pose."""
+    sim = box_sim()
+    pos, quat = rest_pose(sim)
+    hand = push_scene(sim, T=10)
+    far = torch.full((10, 30, 3), 0.5, dtype=torch.float64)
+    pts = torch.stack([torch.cat([hand, far], 1), torch.cat([hand + 0.004, far], 1),
+                       torch.cat([hand.flip(0), far], 1)]).requires_grad_(True)
+    pos0 = torch.stack([pos, pos + torch.tensor([0.002, 0.0, 0.0], dtype=torch.float64), pos])
+    quat0 = quat.expand(3, 4)
+    w = torch.tensor(np.random.default_rng(5).normal(scale=0.2, size=(3, 9, 6)))
+
+    def hook(members):
+        return lambda t, state, idx: w[[members[i] for i in idx], t] * state["q"].norm(dim=-1, keepdim=True)
+
+    lengths = [10, 6, 8]
+    with torch.no_grad():
+        guess = sim.rollout(pts, SOFT, pos0, quat0, cull=False, lengths=lengths)
+    assert (guess["pos"][1, 6:] == guess["pos"][1, 5]).all()
+    both = sim.rollout(pts, SOFT, pos0, quat0, wrench_fn=hook([0, 1, 2]), lengths=lengths,
+                       guess=(guess["pos"], guess["quat"]))
+    assert all(n < 30 + len(hand[0]) for n in both["points_simulated"])  # the far points were culled
+    grads = torch.autograd.grad(both["pos"].sum(), pts)[0]
+    for b, n in enumerate(lengths):
+        alone = sim.rollout(pts[b, :n], SOFT, pos0[b], quat0[b], cull=False, wrench_fn=hook([b]))
+        assert torch.allclose(both["pos"][b, :n], alone["pos"], atol=1e-12)
+        assert torch.allclose(both["quat"][b, :n], alone["quat"], atol=1e-12)
+        g = torch.autograd.grad(alone["pos"].sum() + (10 - n) * alone["pos"][-1].sum(), pts)[0]  # the padding
+        assert torch.allclose(grads[b], g[b], atol=1e-9)
+
+
 def test_wrench_fn_hook_equals_a_precomputed_wrench():
     """The per-frame hook (CorrectedSim's residual wrench) is the same force as the wrench argument, gradients too."""
     sim = box_sim()
@@ -211,7 +243,8 @@ def test_wrench_fn_hook_equals_a_precomputed_wrench():
     hand = push_scene(sim, T=8)
     w = torch.tensor(np.random.default_rng(4).normal(scale=0.3, size=(7, 6)), requires_grad=True)
     a = sim.rollout(hand, SOFT, pos, quat, wrench=w, cull=False)
-    b = sim.rollout(hand, SOFT, pos, quat, cull=False, wrench_fn=lambda t, state, h0, h1: w[t] * state["q"].norm())
+    b = sim.rollout(hand, SOFT, pos, quat, cull=False,
+                    wrench_fn=lambda t, state, members: w[t] * state["q"].norm(dim=-1, keepdim=True))
     plain = sim.rollout(hand, SOFT, pos, quat, cull=False)
     assert (a["pos"] - plain["pos"]).abs().max() > 1e-4  # the wrench matters
     assert torch.allclose(a["pos"], b["pos"], atol=1e-13) and torch.allclose(a["quat"], b["quat"], atol=1e-13)

@@ -263,20 +263,28 @@ def push_stage3(hand, sim_name="mujoco", **kw):
 
 
 def test_teacher_forcing_restarts_from_the_buffer(hand):
-    """window_loss with reset_every k is the frame-weighted mean of free rollouts of k frames, each starting from the
-    buffer's state; 0 is one free rollout through the window; and the restarts change the loss where the quasi sim
-    drifts from the target (the pushed box)."""
+    """world_model_loss with reset_every k is the frame-weighted mean of free rollouts of k frames, each starting from
+    the buffer's state; 0 is one free rollout through the window; and the restarts change the loss where the quasi sim
+    drifts from the target (the pushed box). Windows batched give each window's own figures."""
     tr, st, _ = push_stage3(hand)
     ctrls = rt.exploration(tr["ctrl"].numpy(), 1, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
     states = rt.collect(st.sim, ctrls)[0]
     with torch.no_grad():
         def free(t, n):
-            return float(rt.world_model_loss(st, states, t, n)[0])
+            return float(rt.world_model_loss(st, [(states, t)], n)[0])
 
-        assert float(rt.window_loss(st, states, 1, 9, 0)) == pytest.approx(free(1, 9), rel=1e-12)
+        def forced(t, n, k):
+            return float(rt.world_model_loss(st, [(states, t)], n, reset_every=k)[0])
+
+        assert forced(1, 9, 0) == pytest.approx(free(1, 9), rel=1e-12)
         chunked = (4 * free(1, 4) + 4 * free(5, 4) + free(9, 1)) / 9
-        assert float(rt.window_loss(st, states, 1, 9, 4)) == pytest.approx(chunked, rel=1e-12)
-        assert abs(float(rt.window_loss(st, states, 1, 9, 2)) - free(1, 9)) > 0.05 * free(1, 9)
+        assert forced(1, 9, 4) == pytest.approx(chunked, rel=1e-12)
+        assert abs(forced(1, 9, 2) - free(1, 9)) > 0.05 * free(1, 9)
+        # windows batched: the mean of the windows alone, their errors per window
+        both = rt.world_model_loss(st, [(states, 1), (states, 5)], 4, reset_every=2)
+        assert float(both[0]) == pytest.approx((forced(1, 4, 2) + forced(5, 4, 2)) / 2, rel=1e-12)
+        free_both = rt.world_model_loss(st, [(states, 1), (states, 5)], 4)
+        torch.testing.assert_close(free_both[1][1], rt.world_model_loss(st, [(states, 5)], 4)[1][0])
 
 
 def test_residual_wrench_is_bounded(hand):
@@ -289,10 +297,41 @@ def test_residual_wrench_is_bounded(hand):
     with torch.no_grad():
         res.glob.head[-1].bias.fill_(1e6)
         state = st.qs.init_state(torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
-        hand_pts = torch.tensor([[0.07, 0.0, 0.05], [0.2, 0.0, 0.3]], dtype=torch.float64)
-        w = res(st.qs, state, hand_pts, torch.zeros_like(hand_pts))
+        state = {k: state[k][None] for k in ("x", "q", "vw")}
+        hand_pts = torch.tensor([[[0.07, 0.0, 0.05], [0.2, 0.0, 0.3]]], dtype=torch.float64)
+        w = res(st.qs, state, hand_pts, torch.zeros_like(hand_pts))[0]
     assert float(w[:3].norm()) == pytest.approx(rt.RESIDUAL_LIMIT * res.force_scale, rel=1e-6)
     assert float(w[3:].norm()) == pytest.approx(rt.RESIDUAL_LIMIT * res.torque_scale, rel=1e-6)
+
+
+@pytest.mark.parametrize("sampling", ["knn", "fps"])
+def test_residual_batch_is_its_states_alone(hand, sampling):
+    """The residual networks on a batch of states (contacts and regions as masks, fixed shapes) give each state's
+    own wrench and gradients, for states with and without contacts."""
+    tr, st, args = push_stage3(hand)
+    res = rt.ResidualPhysics(rt.replace(args.residual, sampling=sampling), st.corrected.residual.force_scale).double()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in res.parameters():  # the head starts at zero: every state's wrench would be 0
+            p.normal_(0.0, 0.08)
+    q = torch.as_tensor(tr["robot_qpos"], dtype=torch.float64)[[0, 5, 11]]
+    pts = st.fk.transform_points(q, st.point_body, st.point_local)
+    pos = torch.as_tensor(tr["demo"]["object_pos"][[0, 5, 11]], dtype=torch.float64)
+    pos[1, 0] -= 0.006  # pressed into the hand, tilted: more and other contacts than state 0's
+    pos[2, 2] += 0.5  # far from the hand: no contact, an empty object region
+    quat = torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.985, 0.174, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    state = dict(x=pos + st.qs.com_local, q=quat / quat.norm(dim=-1, keepdim=True),
+                 vw=torch.tensor(np.random.default_rng(1).normal(scale=0.1, size=(3, 6))))
+    pts = pts.clone().requires_grad_(True)
+    vel = torch.tensor(np.random.default_rng(2).normal(scale=0.05, size=pts.shape))
+    w = res(st.qs, state, pts, vel)
+    g = torch.autograd.grad(w.square().sum(), pts)[0]
+    assert w.abs().min(1).values.gt(0).all() and g[:2].abs().max() > 1e-3
+    for b in range(3):
+        one = pts.detach()[b:b + 1].clone().requires_grad_(True)
+        wb = res(st.qs, {k: v[b:b + 1] for k, v in state.items()}, one, vel[b:b + 1])
+        torch.testing.assert_close(wb[0], w[b], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(torch.autograd.grad(wb.square().sum(), one)[0][0], g[b], rtol=1e-9, atol=1e-12)
 
 
 def test_normalise_grads_per_window():
@@ -320,7 +359,7 @@ def test_residual_fit_reduces_world_model_loss(hand):
 
     def loss():
         with torch.no_grad():
-            return float(rt.world_model_loss(st, buf.states[0], 0, 5)[0])
+            return float(rt.world_model_loss(st, [(buf.states[0], 0)], 5)[0])
 
     before = loss()
     opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-1)
@@ -342,7 +381,7 @@ def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectories(hand, va
     fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None),
                              0, val_length=5, val_every=5, reset_every=1, val_rollouts=val_rollouts)
     with torch.no_grad():
-        held = np.mean([float(rt.world_model_loss(st, s, 0, 5)[0]) for s in buf.states[-val_rollouts:]])
+        held = float(rt.world_model_loss(st, [(s, 0) for s in buf.states[-val_rollouts:]], 5)[0])
     assert held == pytest.approx(fit["last"], rel=1e-9)
     assert fit["last"] < 0.97 * fit["first"] and fit["kept_step"] > 0
 
