@@ -92,7 +92,8 @@ class Args:
     table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
     (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
     31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: 4x the work of 1; with the compiled simulator the stiffest-row
-    rollout takes 74 ms forward + backward at 4 (sweeps/bench_quasisim.sh), stages 1-2 ~90 s"""
+    rollout takes 74 ms forward + backward at 4 (sweeps/bench_quasisim.sh; 124 ms on a slower 2-core machine whose
+    tiny torch op takes 3.8 us), stages 1-2 ~90 s"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
