@@ -1107,7 +1107,10 @@ class ResidualPhysics(torch.nn.Module):
             self._obj_normal = qs.sdf_lookup(ro + qs.com_local)[1].detach()
         no = self._obj_normal.to(dt)
         ro_b, no_b = ro[None].expand(B, -1, -1), no[None].expand(B, -1, -1)
-        zeros_o, zeros_h = torch.zeros_like(ro_b), torch.zeros_like(rh)
+
+        def zeros(idx):  # object points' velocity relative to the object, hand points' normals
+            return torch.zeros(*idx.shape, 3, dtype=dt)
+
         force = torch.zeros(B, 3, dtype=dt)
         torque = torch.zeros(B, 3, dtype=dt)
         dd = d.detach()
@@ -1122,8 +1125,8 @@ class ResidualPhysics(torch.nn.Module):
             io, mo = sample_region(ro_b.detach(), pc.detach(), cfg.local_radius, cfg.local_points, cfg.sampling)
             types = torch.cat([torch.zeros_like(ih), torch.ones_like(io)], -1)
             pos = torch.cat([_take(rh, ih), _take(ro_b, io)], -2)
-            vel = torch.cat([_take(vh, ih), _take(zeros_o, io)], -2)
-            nrm = torch.cat([_take(zeros_h, ih), _take(no_b, io)], -2)
+            vel = torch.cat([_take(vh, ih), zeros(io)], -2)
+            nrm = torch.cat([zeros(ih), _take(no_b, io)], -2)
             feats = torch.cat([self.embed(types), (pos - pc[..., None, :]) / cfg.local_radius, vel / VEL_SCALE,
                                nrm], -1)
             d_near = d.gather(1, near)
@@ -1145,8 +1148,8 @@ class ResidualPhysics(torch.nn.Module):
         go_idx, go_ok = sample_region(ro_b.detach(), centre, np.inf, cfg.global_points, cfg.sampling, o_in)
         types = torch.cat([torch.zeros_like(gh_idx), torch.ones_like(go_idx)], -1)
         pos = torch.cat([_take(rh, gh_idx), _take(ro_b, go_idx)], -2)
-        vel = torch.cat([_take(vh, gh_idx), _take(zeros_o, go_idx)], -2)
-        nrm = torch.cat([_take(zeros_h, gh_idx), _take(no_b, go_idx)], -2)
+        vel = torch.cat([_take(vh, gh_idx), zeros(go_idx)], -2)
+        nrm = torch.cat([zeros(gh_idx), _take(no_b, go_idx)], -2)
         feats = torch.cat([self.embed(types), pos / cfg.global_radius, vel / VEL_SCALE, nrm], -1)
         gap = (x[:, 2] + (ro @ R.transpose(-1, -2))[..., 2].amin(-1) - qs.table_z) if qs.table_z is not None \
             else torch.zeros(B, dtype=dt)
