@@ -793,7 +793,7 @@ def main(args: Args) -> dict:
     stage_wall.update({p: trajs[p].wall_s for p in planners})
     out.update(planner=args.planner, model=args.model if args.planner == "gradient" else "-", sim=args.sim,
                hand=hand.name, frames=demo.num_frames, run=name, demo=str(transfer.get("demo_path", "")),
-               residual=args.residual, stage_wall_s=stage_wall)
+               residual=args.residual, stage_wall_s=stage_wall, object_mass_kg=main_sim.object_mass)
     # the MuJoCo description of the scene (the PyBullet twin is built from the same one), for replay and video
     if args.sim == "mujoco":
         scene = main_sim

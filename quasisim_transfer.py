@@ -119,9 +119,8 @@ class Args:
     simulator's identification lowers the mass, undoing part of the curriculum's stiffening: DexMV Shadow 0.28 ->
     0.086 kg over Table 4 (the YCB mustard bottle weighs 0.60 kg), TACO 0.63 -> 0.47 kg. Measured without it,
     Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.5 / 3.4 / 2.4 (held in all
-    three), TACO 11.2 / 11.3 / 11.3 -> 11.2 / 11.2 / 11.5 (lost either way); in MuJoCo (sampling MPC seed 0) the
-    0.63 kg TACO tool then ends 6.97 deg / 2.03 cm off, no S level, against 3.01 / 1.04, S2 S3 with the 0.47 kg one,
-    so the seed's identification stays the default"""
+    three), TACO 11.2 / 11.3 / 11.3 -> 11.2 / 11.2 / 11.5 (lost either way). The seed's identification stays the
+    default; the target simulators of stage 3 give the object --object-density's mass either way"""
     lr: float = 2e-3
     """Adam learning rate of the controls (rad, m; seed: 5e-4, too slow for these iteration counts)"""
     lr_actuation: float = 2e-2

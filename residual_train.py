@@ -117,7 +117,8 @@ class Args:
     object_friction: float = 1.0
     """sliding friction of the object and the table (the hand keeps its own)"""
     object_mass: float | None = None
-    """object mass (kg); default: the identified mass S.mass of transfer.pt"""
+    """object mass (kg); default: the transfer's --object-density times the volume of the collision geometry (the
+    clip's object; not S.mass, which the curriculum's identification lowers: DexMV 0.28 -> 0.09 kg)"""
     start_clearance: float = 0.001
     """the hand's frame-0 pose is moved out of the object until every hand-object contact is at least this far
     apart (m): recorded grasps interpenetrate the object and MuJoCo kicks it away at the first step otherwise
@@ -171,7 +172,7 @@ class Args:
     """weight of hand-object penetration (per mm^2) in control optimisation"""
     grip: float = 1.0
     """grip of the control transformation: every planned fingertip near the object (GRIP_RADIUS) gets finger PD
-    targets that press it into the surface with this many times the object's weight (S.mass g) once the object
+    targets that press it into the surface with this many times the object's weight in the target scene once the object
     stops it; 0 = the planned joint angles only (the quasi simulator's contact starts d_c before the surface, the
     target's at it, so a kinematic plan barely touches there). See the module notes for the measurement"""
     threads: int = 2
@@ -200,7 +201,8 @@ class Physics:
     object_collision: str = "auto"
     coacd_threshold: float = 0.08
     object_friction: float = 1.0
-    object_mass: float = 0.2
+    object_mass: float | None = None  # None: object_density times the collision geometry's volume
+    object_density: float = 400.0
     table_size: float = 1.0
     table_thickness: float = 0.05
     bullet_solver_iterations: int = 50
@@ -215,8 +217,8 @@ def physics_from_kwargs(**kw) -> Physics:
     phys = Physics(**{k: v for k, v in kw.items() if v is not None})
     if phys.object_collision not in COLLISION_METHODS:
         raise qt.InputError(f"object_collision must be one of {COLLISION_METHODS}, got {phys.object_collision!r}")
-    if not (phys.max_timestep > 0 and phys.object_mass > 0):
-        raise qt.InputError("max_timestep and object_mass must be positive")
+    if not (phys.max_timestep > 0 and phys.object_density > 0 and (phys.object_mass or 1.0) > 0):
+        raise qt.InputError("max_timestep, object_mass and object_density must be positive")
     return phys
 
 
@@ -277,8 +279,8 @@ def object_collision_parts(vertices: np.ndarray, faces: np.ndarray, method: str,
 
 def build_scene_spec(hand, demo, phys: Physics) -> tuple[mujoco.MjSpec, dict]:
     """MuJoCo description of the whole scene: the hand as loaded, the object (free body, convex collision pieces
-    from its mesh, mass phys.object_mass) at its frame-0 pose, a table whose top touches the object's lowest point
-    at frame 0, gravity. Both simulators are built from this one description."""
+    from its mesh, mass phys.object_mass or else density phys.object_density) at its frame-0 pose, a table whose top
+    touches the object's lowest point at frame 0, gravity. Both simulators are built from this one description."""
     spec = qt.hand_spec(hand)
     spec.modelname = "target_scene"
     spec.option.gravity = [0.0, 0.0, -9.81]
@@ -291,7 +293,7 @@ def build_scene_spec(hand, demo, phys: Physics) -> tuple[mujoco.MjSpec, dict]:
         parts = object_collision_parts(demo.object_vertices, demo.object_faces, phys.object_collision,
                                        phys.coacd_threshold)
         volume = sum(trimesh.Trimesh(v, f).volume for v, f in parts)
-        density = phys.object_mass / volume
+        density = phys.object_density if phys.object_mass is None else phys.object_mass / volume
         p0 = np.asarray(demo.object_pos[0], np.float64)
         q0 = np.asarray(demo.object_quat[0], np.float64)
         body = spec.worldbody.add_body(name="object", pos=p0, quat=q0)
@@ -339,6 +341,7 @@ class TargetSim:
         self.object_body = m.body("object").id if self.has_object else -1
         self.object_qpos_adr = int(m.jnt_qposadr[m.joint("object_free").id]) if self.has_object else -1
         self.object_geoms = np.flatnonzero(m.geom_bodyid == self.object_body) if self.has_object else np.zeros(0, int)
+        self.object_mass = float(m.body_mass[self.object_body]) if self.has_object else 0.0
         hand_bodies = np.unique(m.jnt_bodyid[self.joint_ids])
         root = hand_bodies[0]
         while m.body_parentid[root] != 0:
@@ -800,12 +803,12 @@ def _close_bullet(client, tmp):
 
 def scene_physics(transfer: dict, args: dict | None = None) -> dict:
     """build_target_sim's physics keywords for a transfer: the target-simulator fields of residual_train Args (a
-    residual.pt's `args`, or this script's), with the object mass defaulting to the transfer's identified S.mass, so
+    residual.pt's `args`, or this script's), the object's density the transfer's --object-density, so
     residual_train.py and mpc_track.py simulate the same scene."""
     args = args or {}
     phys = {k: args[k] for k in ("max_timestep", "object_collision", "coacd_threshold", "object_friction",
-                                 "start_clearance") if args.get(k) is not None}
-    phys["object_mass"] = args.get("object_mass") or float(torch.as_tensor(transfer["S"]["mass"]))
+                                 "start_clearance", "object_mass") if args.get(k) is not None}
+    phys["object_density"] = float(transfer["args"].get("object_density", Physics.object_density))
     return phys
 
 
@@ -1541,7 +1544,7 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
     actuated = qt.hand_actuated_joints(hand)
-    grip_n = args.grip * float(qs.S()["mass"].detach()) * 9.81
+    grip_n = args.grip * sim.object_mass * 9.81
     control = ControlTransform(args.control, sim.nq_hand, actuated, ctrl_scale_of(sim.model), ctrl_gain_of(sim.model),
                                grip_n).double()
     corrected = CorrectedSim(qs, residual, control, row)
@@ -1876,6 +1879,7 @@ def main(args: Args) -> dict:
                        world_model_refined=wm_refined["mean"]))
     qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))
     result = dict(after, before=before, world_model=wm["mean"], world_model_refined=wm_refined["mean"],
+                  object_mass_kg=sim.object_mass, quasi_mass_kg=float(S["mass"]),
                   kept_plan=dict(iteration=res["kept_iteration"], target_score=res["kept_score"]),
                   timing=dict(res["timing"], replay_s=replay_s, stage3_s=stage3_s, stage3_cpu_s=stage3_cpu_s),
                   wall_s=time.perf_counter() - t_start, run=out_dir)

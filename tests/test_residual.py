@@ -233,6 +233,21 @@ def test_bad_sim_name_is_input_error(hand, demo):
         rt.build_target_sim(hand, demo, "mujoco", gravity=3)
 
 
+def test_object_mass_is_the_clips_not_the_identified_one(hand):
+    """The target scene's object weighs --object-density times its volume whatever the quasi simulator identified
+    (S.mass), unless --object-mass is given; the physics keywords carry the transfer's density."""
+    tr = push_transfer(hand)
+    tr["S"]["mass"] = torch.tensor(0.01)
+    tr["args"] = {"object_density": 500.0}
+    demo = rt.demo_of(tr, "push")
+    phys = rt.scene_physics(tr)
+    assert phys == {"object_density": 500.0}
+    sim = rt.build_target_sim(hand, demo, "mujoco", **phys)
+    assert sim.object_mass == pytest.approx(500.0 * 0.05 * 0.05 * 0.08, rel=1e-6)
+    sim = rt.build_target_sim(hand, demo, "mujoco", **rt.scene_physics(tr, {"object_mass": 0.3}))
+    assert sim.object_mass == pytest.approx(0.3, rel=1e-6)
+
+
 def push_transfer(hand, T=12):
     """A transfer.pt-shaped dict: the hand's fingertips push a 5 x 5 x 8 cm box along +x (no H-sim run needed)."""
     box = trimesh.creation.box([0.05, 0.05, 0.08])
