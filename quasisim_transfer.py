@@ -2334,117 +2334,172 @@ class _SDFLookup(torch.autograd.Function):
 
 
 @_JIT
+def _point_velocity(vw: np.ndarray, r: np.ndarray, i: int, out: np.ndarray) -> None:
+    """out = v + w x r[:, i]: the object's velocity at contact i."""
+    out[0] = vw[0] + vw[4] * r[2, i] - vw[5] * r[1, i]
+    out[1] = vw[1] + vw[5] * r[0, i] - vw[3] * r[2, i]
+    out[2] = vw[2] + vw[3] * r[1, i] - vw[4] * r[0, i]
+
+
+# _substep and its adjoint handle each contact in one pass over the points, in scalars, rather than as (3, N) array
+# expressions (~100 temporaries per substep): the same figures to ~1e-12, the kernels ~1.4x faster (bench_quasisim)
+@_JIT
 def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     """One substep (QuasiSim.step): state x (3,), q (4,), vw (6,), s (3, N), sig (N,); hand (3, P) the hand points at
     the end of the substep, vo (3, N) their velocity (zero for the table points), S = (mass, inertia_diag (3,),
     lin_damping, ang_damping), wrench (6,). Returns the new state and what _substep_vjp needs."""
-    dt = c.dt
+    dt, N, P = c.dt, c.k_n.shape[0], hand.shape[1]
     mass, inertia, lin_damping, ang_damping = S
     R = (_Q2R @ np.outer(q, q).reshape(16)).reshape(3, 3)
+    r, u, dist = np.empty((3, N)), np.empty((3, N)), np.empty(N)
     r_h = hand - x[:, None]
     d_h, n_h, sdf = _sdf_eval(c.grid, R.T @ r_h + c.com)
-    r_t = R @ c.obj
-    r = np.concatenate((r_h, r_t), axis=1)
-    u = np.concatenate((R @ -n_h, c.up), axis=1)  # direction of the push on the object
-    d_t = r_t[2] + (x[2] - c.table_z) if c.has_table else c.far
-    bpen = c.bdc - c.beta * np.concatenate((d_h, d_t))
-    linear = bpen > 20  # torch's softplus threshold, kept so that results match the torch version's
+    r[:, :P] = r_h
+    r[:, P:] = R @ c.obj
+    u[:, :P] = R @ -n_h  # direction of the push on the object
+    u[:, P:] = c.up
+    dist[:P] = d_h
+    dist[P:] = r[2, P:] + (x[2] - c.table_z) if c.has_table else c.far
+    bpen = c.bdc - c.beta * dist
     ez = np.exp(np.minimum(bpen, 20.0))
-    sp = np.where(linear, bpen, np.log1p(ez)) / c.beta
+    sp = np.where(bpen > 20, bpen, np.log1p(ez)) / c.beta  # torch's softplus threshold, kept from the torch version
     act = 1.0 / (1.0 + np.exp(-bpen))
-    vn_o = np.sum(vo * u, axis=0)
-    su = np.sum(s * u, axis=0)
-    s_t = s - su * u
-    kfe = sig * c.k_f * act
-    e_n = c.k_n * sp + c.k_d * act * vn_o
-    z = s_t - dt * (vo - vn_o * u)
-    f0 = u * e_n - kfe * z
-    b = dt * kfe
-    # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]
-    uj = np.concatenate((u, _cross(r, u)))  # J_i^T u_i
-    cc = c.kdt * act - b
-    rb = r * b
-    skew_br = _skew(np.sum(rb, axis=1))
-    iw = (R * inertia) @ R.T
-    lhs = (uj * cc) @ uj.T
-    lhs[:3, :3] += np.eye(3) * (b.sum() + lin_damping)
+    # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]; and the wrench of
+    # the contact forces f0_i at the start of the substep
+    lhs, force, uj, f0 = np.zeros((6, 6)), np.zeros(6), np.empty(6), np.empty(3)
+    sum_b, sum_brr, sum_br, brr = 0.0, 0.0, np.zeros(3), np.zeros((3, 3))
+    for i in range(N):
+        vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
+        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+        kfe = sig[i] * c.k_f[i] * act[i]
+        e_n = c.k_n[i] * sp[i] + c.k_d[i] * act[i] * vn_o
+        b = dt * kfe
+        cc = c.kdt[i] * act[i] - b
+        for a in range(3):
+            z = s[a, i] - su * u[a, i] - dt * (vo[a, i] - vn_o * u[a, i])
+            f0[a] = u[a, i] * e_n - kfe * z
+            uj[a] = u[a, i]
+        r0, r1, r2 = r[0, i], r[1, i], r[2, i]
+        uj[3], uj[4], uj[5] = r1 * u[2, i] - r2 * u[1, i], r2 * u[0, i] - r0 * u[2, i], r0 * u[1, i] - r1 * u[0, i]
+        for a in range(6):
+            for k in range(6):
+                lhs[a, k] += cc * uj[a] * uj[k]
+        force[0] += f0[0]
+        force[1] += f0[1]
+        force[2] += f0[2]
+        force[3] += r1 * f0[2] - r2 * f0[1]
+        force[4] += r2 * f0[0] - r0 * f0[2]
+        force[5] += r0 * f0[1] - r1 * f0[0]
+        sum_b += b
+        sum_brr += b * (r0 * r0 + r1 * r1 + r2 * r2)
+        for a in range(3):
+            sum_br[a] += b * r[a, i]
+            for k in range(3):
+                brr[a, k] += b * r[a, i] * r[k, i]
+    skew_br = _skew(sum_br)
+    lhs[:3, :3] += np.eye(3) * (sum_b + lin_damping)
     lhs[:3, 3:] -= skew_br
     lhs[3:, :3] += skew_br
-    lhs[3:, 3:] += np.eye(3) * ((rb * r).sum() + ang_damping) - rb @ r.T
+    lhs[3:, 3:] += np.eye(3) * (sum_brr + ang_damping) - brr
     m6 = np.zeros((6, 6))
     m6[:3, :3] = np.eye(3) * mass
-    m6[3:, 3:] = iw
+    m6[3:, 3:] = (R * inertia) @ R.T
     lhs = m6 + dt * lhs
     wb = R.T @ vw[3:]
     Lb1, gyro = _free_rotation(inertia * wb, inertia, dt)  # momentum after the torque-free rotation (body frame)
-    rhs = np.concatenate((mass * vw[:3], R @ Lb1)) + dt * np.concatenate((np.sum(f0, axis=1),
-                                                                          np.sum(_cross(r, f0), axis=1)))
+    rhs = np.concatenate((mass * vw[:3], R @ Lb1)) + dt * force
     rhs[2] -= dt * c.gravity * mass
     rhs += dt * wrench
     vw1 = np.linalg.solve(lhs, rhs)
-    w1 = vw1[3:]
-    vpt = vw1[:3, None] + _skew(w1) @ r
-    vrel = vpt - vo
-    vrel_n = np.sum(vrel * u, axis=0)
-    y = s_t + dt * (vrel - vrel_n * u)
-    s1 = act * y
-    pn = np.sum(vpt * u, axis=0)
-    fn_pre = c.k_n * (sp - dt * act * pn) - c.k_d * act * vrel_n
-    s1n = np.sqrt(np.sum(s1 * s1, axis=0))
-    ft = c.k_f * s1n
-    lim = c.mu * np.maximum(fn_pre, 0.0) + 1e-12
-    th = np.tanh(ft / lim)
-    ratio = lim * th / (ft + 1e-12)
-    qv = q[1:]
+    # the friction springs s1 after the step, limited by Coulomb (smoothly): s_out = s1 ratio
+    s_out, ratio, th, vpt, s1 = np.empty((3, N)), np.empty(N), np.empty(N), np.empty(3), np.empty(3)
+    for i in range(N):
+        _point_velocity(vw1, r, i, vpt)
+        vrel_n = (vpt[0] - vo[0, i]) * u[0, i] + (vpt[1] - vo[1, i]) * u[1, i] + (vpt[2] - vo[2, i]) * u[2, i]
+        pn = vpt[0] * u[0, i] + vpt[1] * u[1, i] + vpt[2] * u[2, i]
+        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+        for a in range(3):
+            s1[a] = act[i] * (s[a, i] - su * u[a, i] + dt * (vpt[a] - vo[a, i] - vrel_n * u[a, i]))
+        fn_pre = c.k_n[i] * (sp[i] - dt * act[i] * pn) - c.k_d[i] * act[i] * vrel_n
+        ft = c.k_f[i] * np.sqrt(s1[0] * s1[0] + s1[1] * s1[1] + s1[2] * s1[2])
+        lim = c.mu[i] * max(fn_pre, 0.0) + 1e-12
+        th[i] = np.tanh(ft / lim)
+        ratio[i] = lim * th[i] / (ft + 1e-12)
+        for a in range(3):
+            s_out[a, i] = s1[a] * ratio[i]
+    w1, qv = vw1[3:], q[1:]
     q1 = q + (0.5 * dt) * np.concatenate((np.array([-np.sum(w1 * qv)]), q[0] * w1 + _cross(w1, qv)))
     nq1 = np.sqrt(np.sum(q1 * q1))
     qn = q1 / nq1
-    saved = (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
-             Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
-             sig)
-    return (x + dt * vw1[:3], qn, vw1, s1 * ratio, ratio), saved
+    saved = (R, r, u, sdf, n_h, bpen, ez, sp, act, th, lhs, wb, Lb1, gyro, vw, vw1, q, qn, nq1, s, sig, vo, inertia,
+             mass)
+    return (x + dt * vw1[:3], qn, vw1, s_out, ratio), saved
 
 
 @_JIT
 def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) -> tuple:
-    """Adjoint of _substep: gradients of its outputs -> gradients of (x, q, vw, s, sig, hand, vo, S, wrench)."""
-    (R, r_h, sdf, n_h, r, u, linear, ez, act, vn_o, su, s, s_t, kfe, e_n, z, f0, b, uj, cc, iw, mass, lhs, wb,
-     Lb1, gyro, vw, vw1, vpt, vrel, vrel_n, y, s1, pn, fn_pre, s1n, ft, lim, th, ratio, q, qn, nq1, vo, inertia,
-     sig) = saved
-    dt, P, k_n, k_d, k_f = c.dt, r_h.shape[1], c.k_n, c.k_d, c.k_f
+    """Adjoint of _substep: gradients of its outputs -> gradients of (x, q, vw, s, sig, hand, vo, S, wrench).
+    Per-point values of the forward pass are recomputed from what it saved."""
+    (R, r, u, sdf, n_h, bpen, ez, sp, act, th, lhs, wb, Lb1, gyro, vw, vw1, q, qn, nq1, s, sig, vo, inertia,
+     mass) = saved
+    dt, N, P, k_n, k_d, k_f = c.dt, c.k_n.shape[0], n_h.shape[1], c.k_n, c.k_d, c.k_f
     w1 = vw1[3:]
-    # friction limit: s_out = s1 ratio, sig_out = ratio = lim tanh(ft / lim) / (ft + eps)
-    gs1 = gs_out * ratio
-    g_over = (np.sum(gs_out * s1, axis=0) + gsig_out) / (ft + 1e-12)
-    sech2 = 1 - th * th
-    gft = g_over * (sech2 - ratio)
-    gs1 += (gft * k_f / np.where(s1n > 0, s1n, np.inf)) * s1
-    gfn = g_over * (th - ft / lim * sech2) * c.mu * (fn_pre > 0)
-    gsp = k_n * gfn
-    gact = -(k_n * dt * pn + k_d * vrel_n) * gfn + np.sum(gs1 * y, axis=0)
-    gy = act * gs1
-    gvrel_n = -k_d * act * gfn - dt * np.sum(gy * u, axis=0)
-    gpn = -k_n * dt * act * gfn
-    gvrel = dt * gy + gvrel_n * u
-    gu = gvrel_n * vrel + gpn * vpt - dt * vrel_n * gy
-    gvpt = gpn * u + gvrel
-    gvo = -gvrel
+    # pass 1, back through the friction limit to the point velocities after the solve
+    gu, gr, gvo, gy = np.empty((3, N)), np.empty((3, N)), np.empty((3, N)), np.empty((3, N))
+    gact, gsp, gv_sum, gw_sum = np.empty(N), np.empty(N), np.zeros(3), np.zeros(3)
+    vpt, vrel, y, s1, gs1, gvpt = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for i in range(N):
+        _point_velocity(vw1, r, i, vpt)
+        for a in range(3):
+            vrel[a] = vpt[a] - vo[a, i]
+        vrel_n = vrel[0] * u[0, i] + vrel[1] * u[1, i] + vrel[2] * u[2, i]
+        pn = vpt[0] * u[0, i] + vpt[1] * u[1, i] + vpt[2] * u[2, i]
+        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+        for a in range(3):
+            y[a] = s[a, i] - su * u[a, i] + dt * (vrel[a] - vrel_n * u[a, i])
+            s1[a] = act[i] * y[a]
+        fn_pre = k_n[i] * (sp[i] - dt * act[i] * pn) - k_d[i] * act[i] * vrel_n
+        s1n = np.sqrt(s1[0] * s1[0] + s1[1] * s1[1] + s1[2] * s1[2])
+        ft = k_f[i] * s1n
+        lim = c.mu[i] * max(fn_pre, 0.0) + 1e-12
+        ratio = lim * th[i] / (ft + 1e-12)
+        # s_out = s1 ratio, sig_out = ratio = lim tanh(ft / lim) / (ft + eps)
+        g_over = (gs_out[0, i] * s1[0] + gs_out[1, i] * s1[1] + gs_out[2, i] * s1[2] + gsig_out[i]) / (ft + 1e-12)
+        sech2 = 1 - th[i] * th[i]
+        g_s1n = g_over * (sech2 - ratio) * k_f[i] / s1n if s1n > 0 else 0.0
+        gfn = g_over * (th[i] - ft / lim * sech2) * c.mu[i] if fn_pre > 0 else 0.0
+        gsp[i] = k_n[i] * gfn
+        gact[i] = -(k_n[i] * dt * pn + k_d[i] * vrel_n) * gfn
+        for a in range(3):
+            gs1[a] = gs_out[a, i] * ratio + g_s1n * s1[a]
+            gact[i] += gs1[a] * y[a]
+            gy[a, i] = act[i] * gs1[a]
+        gvrel_n = -k_d[i] * act[i] * gfn - dt * (gy[0, i] * u[0, i] + gy[1, i] * u[1, i] + gy[2, i] * u[2, i])
+        gpn = -k_n[i] * dt * act[i] * gfn
+        for a in range(3):
+            gvrel = dt * gy[a, i] + gvrel_n * u[a, i]
+            gu[a, i] = gvrel_n * vrel[a] + gpn * vpt[a] - dt * vrel_n * gy[a, i]
+            gvpt[a] = gpn * u[a, i] + gvrel
+            gvo[a, i] = -gvrel
+            gv_sum[a] += gvpt[a]
+        r0, r1, r2 = r[0, i], r[1, i], r[2, i]
+        gw_sum[0] += r1 * gvpt[2] - r2 * gvpt[1]
+        gw_sum[1] += r2 * gvpt[0] - r0 * gvpt[2]
+        gw_sum[2] += r0 * gvpt[1] - r1 * gvpt[0]
+        gr[0, i] = gvpt[1] * w1[2] - gvpt[2] * w1[1]  # v + w x r: gr = gvpt x w
+        gr[1, i] = gvpt[2] * w1[0] - gvpt[0] * w1[2]
+        gr[2, i] = gvpt[0] * w1[1] - gvpt[1] * w1[0]
     # q_out = q1 / |q1|, q1 = q + dt/2 [0, w1] (x) q
     gq1 = (gqn - qn * np.sum(qn * gqn)) / nq1
     g0, gv = 0.5 * dt * gq1[0], 0.5 * dt * gq1[1:]
     qv = q[1:]
     gq = gq1 + np.concatenate((np.array([np.sum(gv * w1)]), _cross(gv, w1) - g0 * w1))
-    gvw1 = gvw1 + np.concatenate((np.sum(gvpt, axis=1) + dt * gx1,
-                                  np.sum(_cross(r, gvpt), axis=1) - g0 * qv + q[0] * gv + _cross(qv, gv)))
-    gr = _skew(w1).T @ gvpt
+    gvw1 = gvw1 + np.concatenate((gv_sum + dt * gx1, gw_sum - g0 * qv + q[0] * gv + _cross(qv, gv)))
     # the implicit solve: lhs vw1 = rhs = (m v, R L1) + dt (sum_i J_i^T f0_i + gravity + wrench), L1 the momentum
     # after the torque-free rotation of L0 = I R^T w
     grhs = np.linalg.solve(np.ascontiguousarray(lhs.T), gvw1)
     glhs = -np.outer(grhs, vw1)
     h = dt * grhs
-    skew_h = _skew(h[3:])
-    gf0 = h[:3, None] + skew_h @ r
-    gr += skew_h.T @ f0
     giw = np.ascontiguousarray(glhs[3:, 3:])
     gmass = np.trace(glhs[:3, :3]) + np.sum(grhs[:3] * vw[:3]) - c.gravity * h[2]
     gL0, g_inertia = _free_rotation_vjp(gyro, inertia, dt, R.T @ grhs[3:])
@@ -2453,33 +2508,69 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
     gvw = np.concatenate((mass * grhs[:3], R @ gwb))
     gR_rot = np.outer(grhs[3:], Lb1) + np.outer(vw[3:], gwb)
     ga = dt * glhs
-    gcc = np.sum((ga @ uj) * uj, axis=0)
-    guj = (ga + ga.T) @ (uj * cc)
-    gu += guj[:3] + _cross(guj[3:], r)
-    gr += _cross(u, guj[3:])
-    gact += c.kdt * gcc
+    gsym = ga + ga.T
     g22 = np.ascontiguousarray(ga[3:, 3:])
     dg = ga[3:, :3] - ga[:3, 3:]
     axial = np.array([dg[2, 1] - dg[1, 2], dg[0, 2] - dg[2, 0], dg[1, 0] - dg[0, 1]])
-    tr22 = np.trace(g22)
-    g22r = g22 @ r
-    gb = np.trace(ga[:3, :3]) + axial @ r + tr22 * np.sum(r * r, axis=0) - np.sum(r * g22r, axis=0) - gcc
-    gr += b * (axial[:, None] + 2 * tr22 * r - g22r - g22.T @ r)
-    # f0 = u e_n - kfe z, b = dt kfe
-    gu += gf0 * e_n
-    ge = np.sum(gf0 * u, axis=0)
-    gkfe = dt * gb - np.sum(gf0 * z, axis=0)
-    gz = -kfe * gf0
-    gsp += k_n * ge
-    gact += k_d * vn_o * ge + gkfe * sig * k_f
-    gvn_o = k_d * act * ge + dt * np.sum(gz * u, axis=0)
-    gs_t = gy + gz
-    gvo += gvn_o * u - dt * gz
-    gsu = -np.sum(gs_t * u, axis=0)
-    gu += gsu * s - su * gs_t + dt * vn_o * gz + gvn_o * vo
-    gs = gs_t + gsu * u
-    gsig = gkfe * k_f * act
-    gd = -(gsp * np.where(linear, 1.0, ez / (ez + 1)) + c.beta * gact * act * (1 - act))
+    tr11, tr22 = np.trace(ga[:3, :3]), np.trace(g22)
+    # pass 2, back through the solve's matrix and the contact forces f0 to the springs, the points and the distances
+    gs, gsig, gd = np.empty((3, N)), np.empty(N), np.empty(N)
+    uj, guj, f0, z, gf0, gz = np.empty(6), np.empty(6), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    for i in range(N):
+        vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
+        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+        kfe = sig[i] * k_f[i] * act[i]
+        e_n = k_n[i] * sp[i] + k_d[i] * act[i] * vn_o
+        b = dt * kfe
+        cc = c.kdt[i] * act[i] - b
+        r0, r1, r2 = r[0, i], r[1, i], r[2, i]
+        for a in range(3):
+            z[a] = s[a, i] - su * u[a, i] - dt * (vo[a, i] - vn_o * u[a, i])
+            f0[a] = u[a, i] * e_n - kfe * z[a]
+            uj[a] = u[a, i]
+        uj[3], uj[4], uj[5] = r1 * u[2, i] - r2 * u[1, i], r2 * u[0, i] - r0 * u[2, i], r0 * u[1, i] - r1 * u[0, i]
+        gcc = 0.0
+        for a in range(6):
+            acc = 0.0
+            for k in range(6):
+                gcc += uj[a] * ga[a, k] * uj[k]
+                acc += gsym[a, k] * uj[k]
+            guj[a] = cc * acc
+        gf0[0] = h[0] + h[4] * r2 - h[5] * r1  # gf0 = h[:3] + h[3:] x r
+        gf0[1] = h[1] + h[5] * r0 - h[3] * r2
+        gf0[2] = h[2] + h[3] * r1 - h[4] * r0
+        gr[0, i] += f0[1] * h[5] - f0[2] * h[4] + u[1, i] * guj[5] - u[2, i] * guj[4]
+        gr[1, i] += f0[2] * h[3] - f0[0] * h[5] + u[2, i] * guj[3] - u[0, i] * guj[5]
+        gr[2, i] += f0[0] * h[4] - f0[1] * h[3] + u[0, i] * guj[4] - u[1, i] * guj[3]
+        gu[0, i] += guj[0] + guj[4] * r2 - guj[5] * r1
+        gu[1, i] += guj[1] + guj[5] * r0 - guj[3] * r2
+        gu[2, i] += guj[2] + guj[3] * r1 - guj[4] * r0
+        gact[i] += c.kdt[i] * gcc
+        gb = tr11 + axial[0] * r0 + axial[1] * r1 + axial[2] * r2 + tr22 * (r0 * r0 + r1 * r1 + r2 * r2) - gcc
+        for a in range(3):
+            g22r = g22[a, 0] * r0 + g22[a, 1] * r1 + g22[a, 2] * r2
+            g22tr = g22[0, a] * r0 + g22[1, a] * r1 + g22[2, a] * r2
+            gb -= r[a, i] * g22r
+            gr[a, i] += b * (axial[a] + 2 * tr22 * r[a, i] - g22r - g22tr)
+        # f0 = u e_n - kfe z, b = dt kfe
+        ge = gf0[0] * u[0, i] + gf0[1] * u[1, i] + gf0[2] * u[2, i]
+        gkfe = dt * gb - (gf0[0] * z[0] + gf0[1] * z[1] + gf0[2] * z[2])
+        for a in range(3):
+            gz[a] = -kfe * gf0[a]
+        gsp[i] += k_n[i] * ge
+        gact[i] += k_d[i] * vn_o * ge + gkfe * sig[i] * k_f[i]
+        gvn_o = k_d[i] * act[i] * ge + dt * (gz[0] * u[0, i] + gz[1] * u[1, i] + gz[2] * u[2, i])
+        gsu = 0.0
+        for a in range(3):
+            gsu -= (gy[a, i] + gz[a]) * u[a, i]
+        for a in range(3):
+            gs_t = gy[a, i] + gz[a]
+            gvo[a, i] += gvn_o * u[a, i] - dt * gz[a]
+            gu[a, i] += gf0[a] * e_n + gsu * s[a, i] - su * gs_t + dt * vn_o * gz[a] + gvn_o * vo[a, i]
+            gs[a, i] = gs_t + gsu * u[a, i]
+        gsig[i] = gkfe * k_f[i] * act[i]
+        dsp = 1.0 if bpen[i] > 20 else ez[i] / (ez[i] + 1)
+        gd[i] = -(gsp[i] * dsp + c.beta[i] * gact[i] * act[i] * (1 - act[i]))
     # u = [-R n_h, up], r = [r_h, R obj], distance = [sdf(R^T r_h + com), table gap]
     gu_h = np.ascontiguousarray(gu[:, :P])
     gx = gx1.copy()
@@ -2490,10 +2581,11 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
     gloc = _sdf_vjp(sdf, gd[:P], R.T @ -gu_h)
     gr_h = gr[:, :P] + R @ gloc
     gx -= np.sum(gr_h, axis=1)
-    gR = r_h @ gloc.T + gr_t @ c.obj.T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia + gR_rot
+    gR = (np.ascontiguousarray(r[:, :P]) @ gloc.T + gr_t @ c.obj.T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia
+          + gR_rot)
     mq = (gR.reshape(9) @ _Q2R).reshape(4, 4)
     gq += (mq + mq.T) @ q
-    gS = (gmass, np.sum(R * (giw @ R), axis=0) + g_inertia, np.trace(ga[:3, :3]), np.trace(ga[3:, 3:]))
+    gS = (gmass, np.sum(R * (giw @ R), axis=0) + g_inertia, tr11, np.trace(g22))
     return gx, gq, gvw, gs, gsig, gr_h, gvo, gS, h
 
 

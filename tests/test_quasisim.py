@@ -315,7 +315,7 @@ def test_optimise_keeps_the_iterate_its_best_loss_was_measured_at():
 
     log = qt.optimise([dict(params=[x], lr=1.0)], closure, iters=10, patience=3, tol=1e-3, desc="overshoot")
     assert log["loss_best"] == pytest.approx(1e-6) and log["iters"] >= 2
-    assert float(x) == pytest.approx(1e-3)
+    assert float(x.detach()) == pytest.approx(1e-3)
 
 
 def test_knot_basis_interpolates_linearly_between_knots():
