@@ -92,8 +92,8 @@ class Args:
     table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
     (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
     31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: 4x the work of 1; with the compiled simulator the stiffest-row
-    rollout takes 74 ms forward + backward at 4 (sweeps/bench_quasisim.sh; 124 ms on a slower 2-core machine whose
-    tiny torch op takes 3.8 us), stages 1-2 ~90 s"""
+    rollout takes 85-94 ms forward + backward at 4 on a 2-core machine whose tiny torch op takes 3.8 us
+    (sweeps/bench_quasisim.sh), stages 1-2 ~90-150 s"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
@@ -2315,6 +2315,30 @@ def _sdf_vjp(saved: tuple, gd: np.ndarray, gn: np.ndarray) -> np.ndarray:
     return gp
 
 
+@_JIT
+def _min_voxel_distance(grid: SDFGrid, points: np.ndarray, pos: np.ndarray, quat: np.ndarray) -> np.ndarray:
+    """Smallest nearest-voxel distance over frames per point: points (B, T, P, 3) in the world, the object's mesh
+    frame at poses pos (B, T, 3), quat (B, T, 4) (unit); beyond the grid the distance to it is added. (B, P)."""
+    B, T, P = points.shape[0], points.shape[1], points.shape[2]
+    out = np.full((B, P), np.inf)
+    for b in range(B):
+        for t in range(T):
+            R = (_Q2R @ np.outer(quat[b, t], quat[b, t]).reshape(16)).reshape(3, 3)
+            for i in range(P):
+                row, beyond = 0, 0.0
+                d0 = points[b, t, i, 0] - pos[b, t, 0]
+                d1 = points[b, t, i, 1] - pos[b, t, 1]
+                d2 = points[b, t, i, 2] - pos[b, t, 2]
+                for a in range(3):
+                    local = d0 * R[0, a] + d1 * R[1, a] + d2 * R[2, a]
+                    u = (local - grid.origin[a]) / grid.spacing
+                    uc = min(max(u, 0.0), grid.hi[a])
+                    row += int(np.rint(uc)) * grid.strides[a]
+                    beyond += (u - uc) ** 2
+                out[b, i] = min(out[b, i], grid.table[row, 0] + np.sqrt(beyond) * grid.spacing)
+    return out
+
+
 def _as_c(t: torch.Tensor) -> np.ndarray:
     """A tensor's values as the C-contiguous float64 array the compiled kernels take (one signature for every call)."""
     return np.ascontiguousarray(t.detach().numpy())
@@ -2342,7 +2366,9 @@ def _point_velocity(vw: np.ndarray, r: np.ndarray, i: int, out: np.ndarray) -> N
 
 
 # _substep and its adjoint handle each contact in one pass over the points, in scalars, rather than as (3, N) array
-# expressions (~100 temporaries per substep): the same figures to ~1e-12, the kernels ~1.4x faster (bench_quasisim)
+# expressions (~100 temporaries per substep) and BLAS calls on 3 x N blocks: the kernels ~1.6x faster (bench_quasisim:
+# the whole stiffest-row rollout 2.0x against 58f9b5a's), the same figures to 1e-12 (1e-8 at the stiffest row, where
+# the solve amplifies rounding)
 @_JIT
 def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple:
     """One substep (QuasiSim.step): state x (3,), q (4,), vw (6,), s (3, N), sig (N,); hand (3, P) the hand points at
@@ -2351,24 +2377,33 @@ def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple
     dt, N, P = c.dt, c.k_n.shape[0], hand.shape[1]
     mass, inertia, lin_damping, ang_damping = S
     R = (_Q2R @ np.outer(q, q).reshape(16)).reshape(3, 3)
-    r, u, dist = np.empty((3, N)), np.empty((3, N)), np.empty(N)
-    r_h = hand - x[:, None]
-    d_h, n_h, sdf = _sdf_eval(c.grid, R.T @ r_h + c.com)
-    r[:, :P] = r_h
-    r[:, P:] = R @ c.obj
-    u[:, :P] = R @ -n_h  # direction of the push on the object
-    u[:, P:] = c.up
-    dist[:P] = d_h
-    dist[P:] = r[2, P:] + (x[2] - c.table_z) if c.has_table else c.far
-    bpen = c.bdc - c.beta * dist
-    ez = np.exp(np.minimum(bpen, 20.0))
-    sp = np.where(bpen > 20, bpen, np.log1p(ez)) / c.beta  # torch's softplus threshold, kept from the torch version
-    act = 1.0 / (1.0 + np.exp(-bpen))
+    r, u, loc = np.empty((3, N)), np.empty((3, N)), np.empty((3, P))
+    for i in range(P):
+        for a in range(3):
+            r[a, i] = hand[a, i] - x[a]
+        for a in range(3):
+            loc[a, i] = R[0, a] * r[0, i] + R[1, a] * r[1, i] + R[2, a] * r[2, i] + c.com[a, 0]
+    d_h, n_h, sdf = _sdf_eval(c.grid, loc)
     # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]; and the wrench of
     # the contact forces f0_i at the start of the substep
+    bpen, ez, sp, act = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
     lhs, force, uj, f0 = np.zeros((6, 6)), np.zeros(6), np.empty(6), np.empty(3)
     sum_b, sum_brr, sum_br, brr = 0.0, 0.0, np.zeros(3), np.zeros((3, 3))
     for i in range(N):
+        if i < P:  # a hand point: pushes along the object's inward normal
+            for a in range(3):
+                u[a, i] = -(R[a, 0] * n_h[0, i] + R[a, 1] * n_h[1, i] + R[a, 2] * n_h[2, i])
+            dist = d_h[i]
+        else:  # a hull point: the table pushes it up
+            j = i - P
+            for a in range(3):
+                r[a, i] = R[a, 0] * c.obj[0, j] + R[a, 1] * c.obj[1, j] + R[a, 2] * c.obj[2, j]
+                u[a, i] = c.up[a, j]
+            dist = r[2, i] + (x[2] - c.table_z) if c.has_table else c.far[j]
+        bpen[i] = c.bdc[i] - c.beta[i] * dist
+        ez[i] = np.exp(min(bpen[i], 20.0))
+        sp[i] = (bpen[i] if bpen[i] > 20 else np.log1p(ez[i])) / c.beta[i]  # torch's softplus threshold, as before
+        act[i] = 1.0 / (1.0 + np.exp(-bpen[i]))
         vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
         su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
         kfe = sig[i] * c.k_f[i] * act[i]
@@ -2572,17 +2607,28 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
         dsp = 1.0 if bpen[i] > 20 else ez[i] / (ez[i] + 1)
         gd[i] = -(gsp[i] * dsp + c.beta[i] * gact[i] * act[i] * (1 - act[i]))
     # u = [-R n_h, up], r = [r_h, R obj], distance = [sdf(R^T r_h + com), table gap]
-    gu_h = np.ascontiguousarray(gu[:, :P])
-    gx = gx1.copy()
-    gr_t = np.ascontiguousarray(gr[:, P:])
-    if c.has_table:
-        gr_t[2] += gd[P:]
-        gx[2] += gd[P:].sum()
-    gloc = _sdf_vjp(sdf, gd[:P], R.T @ -gu_h)
-    gr_h = gr[:, :P] + R @ gloc
-    gx -= np.sum(gr_h, axis=1)
-    gR = (np.ascontiguousarray(r[:, :P]) @ gloc.T + gr_t @ c.obj.T - gu_h @ n_h.T + (giw + giw.T) @ R * inertia
-          + gR_rot)
+    gn = np.empty((3, P))
+    for i in range(P):
+        for a in range(3):
+            gn[a, i] = -(R[0, a] * gu[0, i] + R[1, a] * gu[1, i] + R[2, a] * gu[2, i])
+    gloc = _sdf_vjp(sdf, gd[:P], gn)
+    gx, gr_h = gx1.copy(), np.empty((3, P))
+    gR = (giw + giw.T) @ R * inertia + gR_rot
+    for i in range(N):
+        if i < P:
+            for a in range(3):
+                gr_h[a, i] = gr[a, i] + R[a, 0] * gloc[0, i] + R[a, 1] * gloc[1, i] + R[a, 2] * gloc[2, i]
+                gx[a] -= gr_h[a, i]
+                for k in range(3):
+                    gR[a, k] += r[a, i] * gloc[k, i] - gu[a, i] * n_h[k, i]
+        else:
+            j = i - P
+            if c.has_table:
+                gr[2, i] += gd[i]
+                gx[2] += gd[i]
+            for a in range(3):
+                for k in range(3):
+                    gR[a, k] += gr[a, i] * c.obj[k, j]
     mq = (gR.reshape(9) @ _Q2R).reshape(4, 4)
     gq += (mq + mq.T) @ q
     gS = (gmass, np.sum(R * (giw @ R), axis=0) + g_inertia, tr11, np.trace(g22))
@@ -2786,13 +2832,10 @@ class QuasiSim(torch.nn.Module):
         """Per hand point of (..., T, P, 3), a lower bound (nearest voxel minus one voxel diagonal) of the smallest
         signed distance a step sees, frame t+1's point vs. the object at frame t (poses (..., T, 3), (..., T, 4)):
         cheap enough to run on every point every rollout. Returns (..., P)."""
-        with torch.no_grad():
-            local = self.object_frame(hand_points[..., 1:, :, :].to(pos.dtype), pos[..., :-1, :], quat[..., :-1, :])
-            u = (local.reshape(-1, 3) - self.sdf_origin) / self.sdf["spacing"]
-            uc = torch.minimum(torch.maximum(u, torch.zeros_like(u)), self.sdf_hi)
-            d = self.sdf_table[(uc.round().long() * self.sdf_strides).sum(-1), 0] + (u - uc).norm(dim=-1) * self.sdf[
-                "spacing"]
-            return (d - 0.87 * self.sdf["spacing"]).reshape(local.shape[:-1]).amin(-2)
+        lead, (T, P) = hand_points.shape[:-3], hand_points.shape[-3:-1]
+        d = _min_voxel_distance(self._grid, _as_c(hand_points.reshape(-1, T, P, 3)[:, 1:].to(torch.float64)),
+                                _as_c(pos.reshape(-1, T, 3)[:, :-1]), _as_c(quat.reshape(-1, T, 4)[:, :-1]))
+        return torch.from_numpy(d - 0.87 * self.sdf["spacing"]).to(pos.dtype).reshape(*lead, P)
 
     def _table_near(self, pos: torch.Tensor, quat: torch.Tensor, margin: float) -> torch.Tensor:
         """Hull points (..., N) that come within margin of the table along poses (..., T, 3), (..., T, 4)."""

@@ -55,13 +55,14 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   q_{t+1} in the target simulator), since the target simulator gives no gradients. On top of it a fixed grip
   (--grip, CorrectedSim.grip): the quasi simulator's contact acts from d_c before the surface, the target's only at
   it, so a kinematically planned grasp barely touches there, and the Shadow fingers' PD servos are weak (kp 1 N m /
-  rad). Fingertips planned near the object get PD targets inside it that press with grip x m g each once the object
-  stops them (K^-1 J^T f). TACO 20:80, Shadow, the same transfer.pt, seeded, grip 0 -> 1: open-loop replay of the
-  stage-3 controls 40.5 -> 47.6 deg, 12.7 -> 8.0 cm (the bin is carried further); after the sampling MPC (64 x 4)
-  9.0 -> 7.7 deg, 1.68 -> 2.14 cm, MPJPE 30.4 -> 33.2 mm, S3 both: mixed, one clip. DexMV 50:110 stays unlifted
-  either way: the recorded
-  grasp puts the thumb on top of the lying bottle (outward normal +z, 15-21 mm off) and the fingers under it
-  (normal -z, up to 13 mm inside), i.e. inside the table it rests on.
+  rad). Fingertips planned near the object get PD targets inside it that press with grip x m g each (m the target
+  scene's object mass) once the object stops them (K^-1 J^T f). TACO 20:80, Shadow, the same transfer.pt, seeded,
+  grip 0 -> 1: open-loop replay of the stage-3 controls 40.5 -> 47.6 deg, 12.7 -> 8.0 cm (the bin is carried
+  further); after the sampling MPC (64 x 4) 9.0 -> 7.7 deg, 1.68 -> 2.14 cm, MPJPE 30.4 -> 33.2 mm, S3 both: mixed,
+  one clip. DexMV 50:110 stays unlifted either way: the recorded grasp puts the thumb on top of the lying bottle
+  (outward normal +z, 15-21 mm off) and the fingers under it (normal -z, up to 13 mm inside), i.e. inside the table
+  it rests on; in MuJoCo every hand contact is then on the bottle's upper half (1.3-2.7 cm above its centre),
+  pressing down with 2-27 N, and none below, so nothing can lift it.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """
