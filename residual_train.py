@@ -121,7 +121,7 @@ class Args:
     """object mass (kg); default: the transfer's --object-density times the volume of the collision geometry, the
     solid the mesh encloses (TACO bin 0.19 kg, DexMV bottle 0.28 kg at 400 kg/m^3). Not the quasi simulator's S.mass:
     that starts from the convex hull (the bin's cavity filled: 0.63 kg) and the curriculum's identification moves it
-    (DexMV 0.28 -> 0.09-0.23 kg, TACO 0.63 -> 0.31-0.44 kg), and it was the default before 4042b09"""
+    (benchmark b21: DexMV 0.28 -> 0.12-0.23 kg, TACO 0.63 -> 0.27-0.44 kg); it was the default before 4042b09"""
     start_clearance: float = 0.001
     """the hand's frame-0 pose is moved out of the object until every hand-object contact is at least this far
     apart (m): recorded grasps interpenetrate the object and MuJoCo kicks it away at the first step otherwise
