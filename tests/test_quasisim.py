@@ -204,6 +204,25 @@ def test_culling_changes_nothing():
     assert torch.allclose(ga, gb, atol=1e-10)
 
 
+def test_min_sdf_bounds_the_distance_from_below():
+    """Culling keeps every point whose min_sdf is within reach, so min_sdf must never exceed the simulator's own
+    distance, per point the smallest over the steps (frame t+1's point against the object at frame t), for any batch
+    shape."""
+    sim = box_sim()
+    rng = np.random.default_rng(3)
+    B, T, P = 2, 5, 200
+    pts = torch.tensor(rng.uniform(-0.08, 0.08, (B, T, P, 3)))
+    pos = torch.tensor(rng.normal(scale=0.01, size=(B, T, 3)))
+    quat = torch.nn.functional.normalize(torch.tensor(rng.normal(size=(B, T, 4))), dim=-1)
+    bound = sim.min_sdf(pts, pos, quat)
+    assert bound.shape == (B, P)
+    d, _ = sim.sdf_lookup(sim.object_frame(pts[:, 1:], pos[:, :-1], quat[:, :-1]).reshape(-1, 3))
+    exact = d.reshape(B, T - 1, P).amin(1)
+    assert (bound <= exact + 1e-12).all()
+    assert (exact - bound).max() < 2 * sim.sdf["spacing"]  # a bound, not a guess: within two voxels
+    assert torch.equal(sim.min_sdf(pts[1], pos[1], quat[1]), bound[1])
+
+
 def test_batched_rollout_is_its_members_alone():
     """B rollouts stepped together (culled along a guess, ragged lengths, a batched wrench hook) give each member's
     own rollout, gradients too; a member's frames after its length repeat its last pose."""
