@@ -244,8 +244,10 @@ def test_object_mass_is_the_clips_not_the_identified_one(hand):
     assert phys == {"object_density": 500.0}
     sim = rt.build_target_sim(hand, demo, "mujoco", **phys)
     assert sim.object_mass == pytest.approx(500.0 * 0.05 * 0.05 * 0.08, rel=1e-6)
-    sim = rt.build_target_sim(hand, demo, "mujoco", **rt.scene_physics(tr, {"object_mass": 0.3}))
-    assert sim.object_mass == pytest.approx(0.3, rel=1e-6)
+    for name in ("mujoco", "pybullet"):  # the PyBullet world is built from the MuJoCo model: the same mass
+        sim = rt.build_target_sim(hand, demo, name, **rt.scene_physics(tr, {"object_mass": 0.3}))
+        assert sim.object_mass == pytest.approx(0.3, rel=1e-6)
+    assert rt.pb.getDynamicsInfo(sim.object_id, -1, physicsClientId=sim.client)[0] == pytest.approx(0.3, rel=1e-6)
 
 
 def push_transfer(hand, T=12):
