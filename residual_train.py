@@ -220,7 +220,7 @@ def physics_from_kwargs(**kw) -> Physics:
     phys = Physics(**{k: v for k, v in kw.items() if v is not None})
     if phys.object_collision not in COLLISION_METHODS:
         raise qt.InputError(f"object_collision must be one of {COLLISION_METHODS}, got {phys.object_collision!r}")
-    if not (phys.max_timestep > 0 and phys.object_density > 0 and (phys.object_mass or 1.0) > 0):
+    if not (phys.max_timestep > 0 and phys.object_density > 0 and (phys.object_mass is None or phys.object_mass > 0)):
         raise qt.InputError("max_timestep, object_mass and object_density must be positive")
     return phys
 

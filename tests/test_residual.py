@@ -248,6 +248,8 @@ def test_object_mass_is_the_clips_not_the_identified_one(hand):
         sim = rt.build_target_sim(hand, demo, name, **rt.scene_physics(tr, {"object_mass": 0.3}))
         assert sim.object_mass == pytest.approx(0.3, rel=1e-6)
     assert rt.pb.getDynamicsInfo(sim.object_id, -1, physicsClientId=sim.client)[0] == pytest.approx(0.3, rel=1e-6)
+    with pytest.raises(rt.qt.InputError, match="positive"):
+        rt.build_target_sim(hand, demo, "mujoco", **rt.scene_physics(tr, {"object_mass": 0.0}))
 
 
 def push_transfer(hand, T=12):
