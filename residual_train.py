@@ -1824,6 +1824,8 @@ def main(args: Args) -> dict:
     if not demo.has_object:
         raise qt.InputError(f"--transfer: {args.transfer} tracks a clip without an object; stage 3 needs one")
     hand = qt.load_hand(transfer["hand"], **(transfer.get("hand_params") or {}))
+    physics = scene_physics(transfer, asdict(args))
+    physics_from_kwargs(**physics)  # bad physics options fail here, before the run folder exists
     run = args.run_name or f"residual_train__{args.exp_name}__{args.seed}__{int(time.time())}"
     out_dir = os.path.join("runs", run)
     os.makedirs(out_dir, exist_ok=True)
@@ -1832,8 +1834,7 @@ def main(args: Args) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(out_dir)
-    sim = build_target_sim(hand, demo, args.sim, q0=np.asarray(transfer["robot_qpos"][0]),
-                           **scene_physics(transfer, asdict(args)))
+    sim = build_target_sim(hand, demo, args.sim, q0=np.asarray(transfer["robot_qpos"][0]), **physics)
     ctrl0 = np.asarray(transfer["ctrl"], np.float64)
     t = time.perf_counter()
     before = replay_metrics(sim, demo, hand, ctrl0)

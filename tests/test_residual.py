@@ -450,6 +450,14 @@ def test_bad_loop_args_are_input_errors(tmp_path, monkeypatch, bad):
     assert not (tmp_path / "runs").exists()
 
 
+def test_bad_physics_fails_before_the_run_folder(hand, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.save(push_transfer(hand), tmp_path / "transfer.pt")
+    with pytest.raises(rt.qt.InputError, match="object_mass"):
+        rt.main(rt.Args(transfer=str(tmp_path / "transfer.pt"), run_name="r", object_mass=0.0))
+    assert not (tmp_path / "runs").exists()
+
+
 def test_bad_transfer_is_input_error(tmp_path):
     bad = tmp_path / "x.pt"
     torch.save({"kind": "mpc"}, bad)
