@@ -2365,6 +2365,48 @@ def _point_velocity(vw: np.ndarray, r: np.ndarray, i: int, out: np.ndarray) -> N
     out[2] = vw[2] + vw[3] * r[1, i] - vw[4] * r[0, i]
 
 
+@_JIT
+def _contact_force(c: Contacts, i: int, r, u, s, sig, vo, sp, act, z, f0, uj) -> tuple:
+    """Contact i at the start of a substep: fills z (the friction spring made tangential and advanced by the hand
+    point's slip), f0 (the contact force on the object) and uj = J_i^T u_i = (u, r x u); returns (vn_o, su, kfe, e_n,
+    b, cc): the hand point's normal speed, the spring's normal part, the friction gain, the normal force magnitude,
+    dt kfe and the normal stiffness left beside the friction's."""
+    dt = c.dt
+    vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
+    su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+    kfe = sig[i] * c.k_f[i] * act[i]
+    e_n = c.k_n[i] * sp[i] + c.k_d[i] * act[i] * vn_o
+    b = dt * kfe
+    cc = c.kdt[i] * act[i] - b
+    for a in range(3):
+        z[a] = s[a, i] - su * u[a, i] - dt * (vo[a, i] - vn_o * u[a, i])
+        f0[a] = u[a, i] * e_n - kfe * z[a]
+        uj[a] = u[a, i]
+    uj[3] = r[1, i] * u[2, i] - r[2, i] * u[1, i]
+    uj[4] = r[2, i] * u[0, i] - r[0, i] * u[2, i]
+    uj[5] = r[0, i] * u[1, i] - r[1, i] * u[0, i]
+    return vn_o, su, kfe, e_n, b, cc
+
+
+@_JIT
+def _spring_after(c: Contacts, i: int, vw1, r, u, s, vo, sp, act, vpt, y) -> tuple:
+    """Contact i after a substep's solve: fills vpt (the object's velocity there) and y (the friction spring before
+    the contact's activation scales it, s1 = act y); returns (vrel_n, pn, fn_pre, s1n): the normal relative and
+    object speeds, the normal force before its clamp and |s1|."""
+    dt = c.dt
+    _point_velocity(vw1, r, i, vpt)
+    vrel_n = (vpt[0] - vo[0, i]) * u[0, i] + (vpt[1] - vo[1, i]) * u[1, i] + (vpt[2] - vo[2, i]) * u[2, i]
+    pn = vpt[0] * u[0, i] + vpt[1] * u[1, i] + vpt[2] * u[2, i]
+    su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
+    for a in range(3):
+        y[a] = s[a, i] - su * u[a, i] + dt * (vpt[a] - vo[a, i] - vrel_n * u[a, i])
+    fn_pre = c.k_n[i] * (sp[i] - dt * act[i] * pn) - c.k_d[i] * act[i] * vrel_n
+    # |s1| from s1 itself, not act |y|: it must underflow to 0 with s1 (the adjoint divides by it; act |y| gave
+    # 1e-305 for a far point and an infinite gradient)
+    s1n = np.sqrt((act[i] * y[0]) ** 2 + (act[i] * y[1]) ** 2 + (act[i] * y[2]) ** 2)
+    return vrel_n, pn, fn_pre, s1n
+
+
 # _substep and its adjoint handle each contact in one pass over the points, in scalars, rather than as (3, N) array
 # expressions (~100 temporaries per substep) and BLAS calls on 3 x N blocks: the kernels ~1.6x faster (bench_quasisim:
 # the whole stiffest-row rollout 2.0x against 58f9b5a's), the same figures to 1e-12 (1e-8 at the stiffest row, where
@@ -2387,7 +2429,7 @@ def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple
     # M' = M + dt (D + sum_i J_i^T (b_i + (kdt_i act_i - b_i) u_i u_i^T) J_i), J_i = [I, -[r_i]x]; and the wrench of
     # the contact forces f0_i at the start of the substep
     bpen, ez, sp, act = np.empty(N), np.empty(N), np.empty(N), np.empty(N)
-    lhs, force, uj, f0 = np.zeros((6, 6)), np.zeros(6), np.empty(6), np.empty(3)
+    lhs, force, uj, f0, z = np.zeros((6, 6)), np.zeros(6), np.empty(6), np.empty(3), np.empty(3)
     sum_b, sum_brr, sum_br, brr = 0.0, 0.0, np.zeros(3), np.zeros((3, 3))
     for i in range(N):
         if i < P:  # a hand point: pushes along the object's inward normal
@@ -2404,18 +2446,8 @@ def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple
         ez[i] = np.exp(min(bpen[i], 20.0))
         sp[i] = (bpen[i] if bpen[i] > 20 else np.log1p(ez[i])) / c.beta[i]  # torch's softplus threshold, as before
         act[i] = 1.0 / (1.0 + np.exp(-bpen[i]))
-        vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
-        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
-        kfe = sig[i] * c.k_f[i] * act[i]
-        e_n = c.k_n[i] * sp[i] + c.k_d[i] * act[i] * vn_o
-        b = dt * kfe
-        cc = c.kdt[i] * act[i] - b
-        for a in range(3):
-            z = s[a, i] - su * u[a, i] - dt * (vo[a, i] - vn_o * u[a, i])
-            f0[a] = u[a, i] * e_n - kfe * z
-            uj[a] = u[a, i]
+        b, cc = _contact_force(c, i, r, u, s, sig, vo, sp, act, z, f0, uj)[4:]
         r0, r1, r2 = r[0, i], r[1, i], r[2, i]
-        uj[3], uj[4], uj[5] = r1 * u[2, i] - r2 * u[1, i], r2 * u[0, i] - r0 * u[2, i], r0 * u[1, i] - r1 * u[0, i]
         for a in range(6):
             for k in range(6):
                 lhs[a, k] += cc * uj[a] * uj[k]
@@ -2447,21 +2479,15 @@ def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple
     rhs += dt * wrench
     vw1 = np.linalg.solve(lhs, rhs)
     # the friction springs s1 after the step, limited by Coulomb (smoothly): s_out = s1 ratio
-    s_out, ratio, th, vpt, s1 = np.empty((3, N)), np.empty(N), np.empty(N), np.empty(3), np.empty(3)
+    s_out, ratio, th, vpt, y = np.empty((3, N)), np.empty(N), np.empty(N), np.empty(3), np.empty(3)
     for i in range(N):
-        _point_velocity(vw1, r, i, vpt)
-        vrel_n = (vpt[0] - vo[0, i]) * u[0, i] + (vpt[1] - vo[1, i]) * u[1, i] + (vpt[2] - vo[2, i]) * u[2, i]
-        pn = vpt[0] * u[0, i] + vpt[1] * u[1, i] + vpt[2] * u[2, i]
-        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
-        for a in range(3):
-            s1[a] = act[i] * (s[a, i] - su * u[a, i] + dt * (vpt[a] - vo[a, i] - vrel_n * u[a, i]))
-        fn_pre = c.k_n[i] * (sp[i] - dt * act[i] * pn) - c.k_d[i] * act[i] * vrel_n
-        ft = c.k_f[i] * np.sqrt(s1[0] * s1[0] + s1[1] * s1[1] + s1[2] * s1[2])
+        fn_pre, s1n = _spring_after(c, i, vw1, r, u, s, vo, sp, act, vpt, y)[2:]
+        ft = c.k_f[i] * s1n
         lim = c.mu[i] * max(fn_pre, 0.0) + 1e-12
         th[i] = np.tanh(ft / lim)
         ratio[i] = lim * th[i] / (ft + 1e-12)
         for a in range(3):
-            s_out[a, i] = s1[a] * ratio[i]
+            s_out[a, i] = act[i] * y[a] * ratio[i]
     w1, qv = vw1[3:], q[1:]
     q1 = q + (0.5 * dt) * np.concatenate((np.array([-np.sum(w1 * qv)]), q[0] * w1 + _cross(w1, qv)))
     nq1 = np.sqrt(np.sum(q1 * q1))
@@ -2482,19 +2508,11 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
     # pass 1, back through the friction limit to the point velocities after the solve
     gu, gr, gvo, gy = np.empty((3, N)), np.empty((3, N)), np.empty((3, N)), np.empty((3, N))
     gact, gsp, gv_sum, gw_sum = np.empty(N), np.empty(N), np.zeros(3), np.zeros(3)
-    vpt, vrel, y, s1, gs1, gvpt = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    vpt, y, s1, gs1, gvpt = np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for i in range(N):
-        _point_velocity(vw1, r, i, vpt)
+        vrel_n, pn, fn_pre, s1n = _spring_after(c, i, vw1, r, u, s, vo, sp, act, vpt, y)
         for a in range(3):
-            vrel[a] = vpt[a] - vo[a, i]
-        vrel_n = vrel[0] * u[0, i] + vrel[1] * u[1, i] + vrel[2] * u[2, i]
-        pn = vpt[0] * u[0, i] + vpt[1] * u[1, i] + vpt[2] * u[2, i]
-        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
-        for a in range(3):
-            y[a] = s[a, i] - su * u[a, i] + dt * (vrel[a] - vrel_n * u[a, i])
             s1[a] = act[i] * y[a]
-        fn_pre = k_n[i] * (sp[i] - dt * act[i] * pn) - k_d[i] * act[i] * vrel_n
-        s1n = np.sqrt(s1[0] * s1[0] + s1[1] * s1[1] + s1[2] * s1[2])
         ft = k_f[i] * s1n
         lim = c.mu[i] * max(fn_pre, 0.0) + 1e-12
         ratio = lim * th[i] / (ft + 1e-12)
@@ -2513,7 +2531,7 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
         gpn = -k_n[i] * dt * act[i] * gfn
         for a in range(3):
             gvrel = dt * gy[a, i] + gvrel_n * u[a, i]
-            gu[a, i] = gvrel_n * vrel[a] + gpn * vpt[a] - dt * vrel_n * gy[a, i]
+            gu[a, i] = gvrel_n * (vpt[a] - vo[a, i]) + gpn * vpt[a] - dt * vrel_n * gy[a, i]
             gvpt[a] = gpn * u[a, i] + gvrel
             gvo[a, i] = -gvrel
             gv_sum[a] += gvpt[a]
@@ -2552,18 +2570,8 @@ def _substep_vjp(c: Contacts, saved: tuple, gx1, gqn, gvw1, gs_out, gsig_out) ->
     gs, gsig, gd = np.empty((3, N)), np.empty(N), np.empty(N)
     uj, guj, f0, z, gf0, gz = np.empty(6), np.empty(6), np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     for i in range(N):
-        vn_o = vo[0, i] * u[0, i] + vo[1, i] * u[1, i] + vo[2, i] * u[2, i]
-        su = s[0, i] * u[0, i] + s[1, i] * u[1, i] + s[2, i] * u[2, i]
-        kfe = sig[i] * k_f[i] * act[i]
-        e_n = k_n[i] * sp[i] + k_d[i] * act[i] * vn_o
-        b = dt * kfe
-        cc = c.kdt[i] * act[i] - b
+        vn_o, su, kfe, e_n, b, cc = _contact_force(c, i, r, u, s, sig, vo, sp, act, z, f0, uj)
         r0, r1, r2 = r[0, i], r[1, i], r[2, i]
-        for a in range(3):
-            z[a] = s[a, i] - su * u[a, i] - dt * (vo[a, i] - vn_o * u[a, i])
-            f0[a] = u[a, i] * e_n - kfe * z[a]
-            uj[a] = u[a, i]
-        uj[3], uj[4], uj[5] = r1 * u[2, i] - r2 * u[1, i], r2 * u[0, i] - r0 * u[2, i], r0 * u[1, i] - r1 * u[0, i]
         gcc = 0.0
         for a in range(6):
             acc = 0.0
@@ -2721,10 +2729,6 @@ class QuasiSim(torch.nn.Module):
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
         self._grid = sdf_grid(self.sdf)
-        self.register_buffer("sdf_table", torch.from_numpy(self._grid.table))
-        self.register_buffer("sdf_origin", torch.tensor(self.sdf["origin"], dtype=f64))
-        self.register_buffer("sdf_hi", torch.tensor(self._grid.hi, dtype=f64))
-        self.register_buffer("sdf_strides", torch.tensor(self._grid.strides))
         self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=f64))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
@@ -2780,7 +2784,7 @@ class QuasiSim(torch.nn.Module):
     def init_state(self, pos: torch.Tensor, quat: torch.Tensor, vel=None, angvel=None, num_points: int = 0,
                    num_table: int | None = None) -> dict:
         """State from a mesh-frame pose and the mesh origin's linear / world angular velocity (default at rest)."""
-        dt = self.sdf_table.dtype
+        dt = torch.float64
         pos, quat = torch.as_tensor(pos, dtype=dt), torch.as_tensor(quat, dtype=dt)
         quat = quat / quat.norm()
         w = torch.zeros(3, dtype=dt) if angvel is None else torch.as_tensor(angvel, dtype=dt)
