@@ -13,26 +13,29 @@ demo.npz (the tracked window), metrics.json, errors.png, video.mp4; and runs/<ru
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
-import mujoco
-import mujoco.rollout
-import numpy as np
-import scipy.ndimage
-import torch
-import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering of video.mp4; before mujoco loads
 
-import quasisim_transfer as qt
-import residual_train as rt
-from quasisim_transfer import Demo, InputError, compute_metrics, load_hand, save_demo
-from residual_train import SimDiverged, build_target_sim
+import mujoco  # noqa: E402
+import mujoco.rollout  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.ndimage  # noqa: E402
+import torch  # noqa: E402
+import tyro  # noqa: E402
+from torch.utils.tensorboard import SummaryWriter  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+import quasisim_transfer as qt  # noqa: E402
+import residual_train as rt  # noqa: E402
+from quasisim_transfer import Demo, InputError, compute_metrics, load_hand, save_demo  # noqa: E402
+from residual_train import SimDiverged, build_target_sim  # noqa: E402
 
 
 @dataclass
@@ -87,6 +90,27 @@ class Args:
     the hand off the human's pose on the real clips without lifting their objects, so it is off by default"""
     contact_dist: float = 0.015
     """human fingertip-to-surface distance (m) below which the demo counts the fingertip as touching"""
+
+    # ---- the grasp the plan starts from ----
+    grasp: Literal["auto", "demo", "synthesize"] = "auto"
+    """demo: track the transferred plan's grasp; synthesize: replace it with one planned in the target scene
+    (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb
+    opposing, closed before the demo's lift, then carried along the demo's object motion); auto: synthesize only
+    where the recorded grasp is infeasible: a fingertip touching the object before the lift is within
+    --grasp-clearance of the table (DexMV 50:110, whose fingers are under the lying bottle, inside the table)"""
+    grasp_clearance: float = 0.01
+    """auto: a touching human fingertip this near the table top (m) makes the recorded grasp infeasible"""
+    grasp_press: tuple[float, ...] = (0.005, 0.01)
+    """synthesized grasp candidates: their fingertip targets lie this far (m) inside the object's surface, so the PD
+    servos squeeze it"""
+    grasp_opposition: tuple[float, ...] = (0.1, 0.3)
+    """synthesized grasp candidates: how far (m) the thumb's contact may move from the recorded thumb per unit of
+    opposition gained (1 + n_thumb . n_fingers, 0 when the thumb pushes straight against the fingers)"""
+    grasp_start_raise: tuple[float, ...] = (0.03, 0.06)
+    """synthesized grasp candidates: the grasp pose is searched from the planned one raised this much (m), once
+    directly and once reached through the object first and then out of it. Every combination is planned and
+    replayed open-loop in a copy of the target MuJoCo; the one whose object follows the demo best (the MPC's
+    tracking cost) is tracked"""
 
     # ---- gradient planner ----
     grad_horizon: int = 3
@@ -221,6 +245,43 @@ def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoin
         gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, tips, pos, quat), 0.0)
         per_frame = per_frame + args.w_contact * (ref.touch[frames] * gap_cm**2).sum(-1)
     return per_frame.sum(-1)
+
+
+# ==== A GRASP THE TARGET SCENE ALLOWS ====
+
+
+def grasp_controls(corrected, hand, demo: Demo, q_plan: np.ndarray) -> np.ndarray:
+    """PD targets (T, nu) of a planned hand trajectory along the demo's object motion: through the control
+    transformation and grip of residual.pt's corrected simulator when given, else the joint targets themselves."""
+    if corrected is None:
+        return qt.hand_ctrl(hand, q_plan)
+    f64 = torch.float64
+    with torch.no_grad():
+        return corrected.pd_targets(
+            torch.as_tensor(q_plan, dtype=f64), torch.as_tensor(demo.object_pos, dtype=f64),
+            torch.as_tensor(demo.object_quat, dtype=f64)).numpy()
+
+
+def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
+    """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
+    reaching through the object first or not),
+    each replayed open-loop in sim (a planning copy of the target MuJoCo; the evaluated one is built afresh): its
+    hand trajectory, PD targets and what was tried."""
+    best, tried = None, []
+    corrected = rt.load_corrected_sim(args.residual) if args.residual else None
+    for press, opposition, start_raise, kinematic_first in itertools.product(
+            args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)):
+        q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
+                                      kinematic_first, args.seed)
+        ctrl = grasp_controls(corrected, hand, demo, q)
+        r = rt.replay(sim, ctrl)
+        cost = float(tracking_cost(ref, np.arange(len(q)), r["object_pos"], r["object_quat"], r["keypoints"], args))
+        tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
+                          open_loop_cost=cost, site_err_mm=info["site_err_mm"]))
+        if best is None or cost < best[0]:
+            best = (cost, q, ctrl, info)
+    _, q, ctrl, info = best
+    return q, ctrl, dict(info, candidates=tried)
 
 
 # ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
@@ -762,6 +823,17 @@ def main(args: Args) -> dict:
     q0 = as_numpy(transfer["robot_qpos"])[0].astype(np.float64)
     physics = rt.scene_physics(transfer, residual["args"] if residual is not None else None)
     ref = Reference.from_demo(demo, hand, args.contact_dist)
+    q_nominal, grasp = nominal_qpos(transfer, residual), {"grasp": "demo"}
+    if args.grasp != "demo":
+        plan_sim = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
+        if args.grasp == "synthesize" or rt.infeasible_grasp(demo, hand, ref.touch, plan_sim.table_top,
+                                                             args.grasp_clearance):
+            q_nominal, nominal, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+            grasp = {"grasp": "synthesized", "grasp_info": info}
+            # the person's keypoints hold the infeasible grasp: the MPC follows the planned hand (MPJPE is still
+            # measured against the person)
+            sites = list(hand.keypoint_sites)
+            ref = replace(ref, keypoints=qt.TorchFK(hand).site_positions(torch.as_tensor(q_nominal), sites).numpy())
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")
@@ -780,7 +852,7 @@ def main(args: Args) -> dict:
             planner = SamplingPlanner(sim, nominal, ref, hand, args)
         elif p == "gradient":
             planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim, residual), hand,
-                                      nominal_qpos(transfer, residual), ref, args)
+                                      q_nominal, ref, args)
         trajs[p] = run_rollout(sim, p, nominal, planner)
         metrics[p] = trajectory_metrics(demo, hand, trajs[p])
         if p == args.planner:
@@ -793,7 +865,7 @@ def main(args: Args) -> dict:
     stage_wall.update({p: trajs[p].wall_s for p in planners})
     out.update(planner=args.planner, model=args.model if args.planner == "gradient" else "-", sim=args.sim,
                hand=hand.name, frames=demo.num_frames, run=name, demo=str(transfer.get("demo_path", "")),
-               residual=args.residual, stage_wall_s=stage_wall, object_mass_kg=main_sim.object_mass)
+               residual=args.residual, stage_wall_s=stage_wall, object_mass_kg=main_sim.object_mass, **grasp)
     # the MuJoCo description of the scene (the PyBullet twin is built from the same one), for replay and video
     if args.sim == "mujoco":
         scene = main_sim

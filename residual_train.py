@@ -62,7 +62,12 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   one clip. DexMV 50:110 stays unlifted either way: the recorded grasp puts the thumb on top of the lying bottle
   (outward normal +z, 15-21 mm off) and the fingers under it (normal -z, up to 13 mm inside), i.e. inside the table
   it rests on; in MuJoCo every hand contact is then on the bottle's upper half (1.3-2.7 cm above its centre),
-  pressing down with 2-27 N, and none below, so nothing can lift it.
+  pressing down with 2-27 N, and none below, so nothing can lift it. synthesize_grasp plans a grasp the scene
+  allows instead (mpc_track --grasp auto uses it where the recorded one is infeasible). TargetSim.reach, its
+  collision-aware IK, converges (site errors 0 mm, no penetration) in 6 of 6 b22 DexMV transfers x start heights 3
+  and 6 cm when it first reaches through the object and then out of it, against 7 of 12 reaching around it
+  directly. Executing a reached grasp is the weak part: the PD-driven hand follows the
+  plan to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """
@@ -322,6 +327,9 @@ class SimDiverged(RuntimeError):
     """The target simulation produced non-finite values."""
 
 
+REACH_CLEARANCE = 0.002  # m: TargetSim.reach keeps the hand's bodies this far out of what they must not touch
+
+
 class TargetSim:
     """A realistic simulator of the transfer scene. ctrl (nu,) are the hand's joint position targets (the PD
     targets of its position actuators), held for steps_per_frame physics steps per demo frame."""
@@ -345,6 +353,8 @@ class TargetSim:
         self.object_qpos_adr = int(m.jnt_qposadr[m.joint("object_free").id]) if self.has_object else -1
         self.object_geoms = np.flatnonzero(m.geom_bodyid == self.object_body) if self.has_object else np.zeros(0, int)
         self.object_mass = float(m.body_mass[self.object_body]) if self.has_object else 0.0
+        tg = m.geom("table") if self.has_object else None
+        self.table_top = float(tg.size[2] + tg.pos[2]) if self.has_object else None  # m
         hand_bodies = np.unique(m.jnt_bodyid[self.joint_ids])
         root = hand_bodies[0]
         while m.body_parentid[root] != 0:
@@ -370,28 +380,16 @@ class TargetSim:
         first step. Damped least squares on the hand-object contact Jacobians, joint limits held; the object stays
         at the demo's frame-0 pose. Returns the pose and the deepest penetration before and after (mm)."""
         m, d = self.model, mujoco.MjData(self.model)
-        dof = m.jnt_dofadr[self.joint_ids]
         lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
-        jac, first = np.zeros((3, m.nv)), 0.0
+        first, obstacles = 0.0, set(self.object_geoms.tolist())
         # the least-change step moves the fingers before the whole hand (root columns weighted down), and no joint
         # more than 2 mm / 0.02 rad per iteration: many contact rows make the step ill-conditioned
         weight = np.where(np.arange(len(q)) < 6, 0.1, 1.0)
-        max_step = np.where(m.jnt_type[self.joint_ids] == mujoco.mjtJoint.mjJNT_SLIDE, 0.002, 0.02)
+        max_step = self._max_step(0.002, 0.02)
         for it in range(iters + 1):
             d.qpos[self.hand_qpos_adr] = q
             mujoco.mj_forward(m, d)
-            rows, gaps = [], []
-            for c in d.contact[:d.ncon]:
-                b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-                if c.dist >= clearance or self.object_body not in (b1, b2):
-                    continue
-                hand_body = b2 if b1 == self.object_body else b1
-                if not self.hand_body_mask[hand_body]:
-                    continue
-                away = c.frame[:3] if b1 == self.object_body else -c.frame[:3]  # the normal points geom1 -> geom2
-                mujoco.mj_jac(m, d, jac, None, c.pos, hand_body)
-                rows.append(away @ jac[:, dof])
-                gaps.append(clearance - c.dist)
+            rows, gaps = self._contact_rows(d, clearance, obstacles)
             depth = max(1000.0 * (max(gaps, default=clearance) - clearance), 0.0)
             first = depth if it == 0 else first
             if not rows or it == iters:
@@ -400,6 +398,68 @@ class TargetSim:
             dq = weight * (J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(len(e)), e))
             q = np.clip(q + dq * min(1.0, float(np.min(max_step / (np.abs(dq) + 1e-12)))), lo, hi)
         return q, (first, depth)
+
+    def _max_step(self, slide: float, hinge: float) -> np.ndarray:
+        return np.where(self.model.jnt_type[self.joint_ids] == mujoco.mjtJoint.mjJNT_SLIDE, slide, hinge)
+
+    def _contact_rows(self, d: mujoco.MjData, clearance: float, obstacles: set, exempt: set = frozenset()):
+        """For each contact of a hand body (not in exempt) with a geom in obstacles closer than clearance: the row
+        (nq_hand,) of the body's velocity along the normal away from the obstacle, and the gap still to open."""
+        m, jac = self.model, np.zeros((3, self.model.nv))
+        dof = m.jnt_dofadr[self.joint_ids]
+        rows, gaps = [], []
+        for c in d.contact[:d.ncon]:
+            if c.dist >= clearance:
+                continue
+            for hand_geom, other, sign in ((c.geom2, c.geom1, 1.0), (c.geom1, c.geom2, -1.0)):
+                body = m.geom_bodyid[hand_geom]  # the normal points geom1 -> geom2
+                if self.hand_body_mask[body] and other in obstacles and body not in exempt:
+                    mujoco.mj_jac(m, d, jac, None, c.pos, body)
+                    rows.append(sign * c.frame[:3] @ jac[:, dof])
+                    gaps.append(clearance - c.dist)
+        return rows, gaps
+
+    def reach(self, q: np.ndarray, obj_pos, obj_quat, sites, targets: np.ndarray, press_bodies: set = frozenset(),
+              iters: int = 150) -> tuple[np.ndarray, dict]:
+        """A hand pose near q whose sites reach targets (K, 3) with no hand body inside the object (press_bodies
+        excepted: the fingertips meant to press into it) or the table, the object held at the given pose in a
+        planning copy of the scene (the simulation itself is not touched). Damped least squares on the site errors
+        and the violated contacts, joint limits and couplings held. Returns q and the remaining site errors (mm)
+        and deepest penetration (mm)."""
+        m, d = self.model, mujoco.MjData(self.model)
+        lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
+        driven = np.ones(len(q), bool)  # coupled joints follow their drivers (project_qpos), so they take no step
+        driven[[c[0] for c in qt._hand_info(self.hand.spec_xml)["couplings"]]] = False
+        object_geoms, table = set(self.object_geoms.tolist()), {m.geom("table").id}
+        damping = np.diag(self._max_step(0.02, 1e-3) ** 2 + 1e-6)  # Tikhonov: slides per m, hinges per rad
+        max_step = self._max_step(0.003, 0.03)
+        jac = np.zeros((3, m.nv))
+        dof = m.jnt_dofadr[self.joint_ids]
+        a = self.object_qpos_adr
+        q = np.asarray(q, np.float64).copy()
+        for it in range(iters + 1):
+            d.qpos[self.hand_qpos_adr] = q
+            d.qpos[a:a + 3], d.qpos[a + 3:a + 7] = obj_pos, obj_quat
+            mujoco.mj_forward(m, d)
+            rows, err = [], []
+            for s, target in zip(sites, targets, strict=True):
+                mujoco.mj_jacSite(m, d, jac, None, s)
+                rows.extend(jac[:, dof])
+                err.extend(target - d.site_xpos[s])
+            site_err = np.linalg.norm(np.reshape(err, (-1, 3)), axis=1)
+            obj_rows, obj_gaps = self._contact_rows(d, REACH_CLEARANCE, object_geoms, press_bodies)
+            table_rows, table_gaps = self._contact_rows(d, REACH_CLEARANCE, table, set())
+            cr, cg = obj_rows + table_rows, obj_gaps + table_gaps
+            if it == iters:
+                break
+            # contact rows weigh 3x a site's: a pose that reaches but interpenetrates is worse than one 1 cm short
+            J = np.asarray(rows + [3.0 * r for r in cr]) * driven
+            e = np.asarray(err + [3.0 * g for g in cg])
+            dq = np.linalg.solve(J.T @ J + damping, J.T @ e)
+            q = q + dq * min(1.0, float(np.min(max_step / (np.abs(dq) + 1e-12))))
+            q = qt.project_qpos(self.hand, torch.as_tensor(np.clip(q, lo, hi))).numpy()
+        depth = max(max(cg, default=REACH_CLEARANCE) - REACH_CLEARANCE, 0.0)
+        return q, dict(site_err_mm=(1000 * site_err).round(1).tolist(), penetration_mm=1000 * depth)
 
     # shared helpers -----------------------------------------------------------------------------------------------
     def _check(self, *arrays):
@@ -861,6 +921,111 @@ def export_scene(spec: mujoco.MjSpec, out_dir: str) -> str:
         f.write(s.to_xml())
     os.replace(tmp, path)
     return path
+
+
+# ==== GRASP SYNTHESIS (a recorded grasp the target scene cannot hold) ====
+
+# a video-estimated grasp can put fingers inside the table (DexMV 50:110: under the lying bottle, 5-11 mm above the
+# table top, where a robot fingertip of ~1 cm radius cannot be); the target simulator then stops them on the
+# object's upper half and nothing lifts it
+GRASP_TIP_RADIUS = 0.010  # m: a robot fingertip's radius, roughly (Shadow, EyeSight)
+GRASP_LIFT = 0.01  # m: the demo object has been lifted once it is this far above its start
+GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their grasp points before closing
+GRASP_HOVER = 0.08  # m: the hand first rises this far above its approach pose, clear of the object's top
+GRASP_FRAMES = 8  # frames needed before the lift: rise (3), reshape over the object, descend (4), close (3)
+
+
+def demo_lift_frame(demo) -> int | None:
+    """First frame at which the demo's object is GRASP_LIFT above its start (None: never lifted)."""
+    up = np.flatnonzero(np.asarray(demo.object_pos)[:, 2] - demo.object_pos[0][2] > GRASP_LIFT)
+    return int(up[0]) if len(up) else None
+
+
+def infeasible_grasp(demo, hand, touch: np.ndarray, table_top: float, clearance: float) -> bool:
+    """Whether a fingertip that touches the object in the frame before the lift is within clearance of the table
+    top: then no robot fingertip can be where the person's was."""
+    t = demo_lift_frame(demo)
+    if t is None or t < 1:
+        return False
+    kp = np.asarray(demo.hand_keypoints)[t - 1, np.asarray(hand.human_keypoint_index)]
+    tips = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")]
+    z = kp[tips, 2] - table_top
+    return bool((touch[t - 1] & (z < clearance)).any())
+
+
+def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,
+                     opposition: float = 0.3, start_raise: float = 0.03, kinematic_first: bool = False,
+                     seed: int = 0) -> tuple[np.ndarray, dict]:
+    """A hand trajectory (T, nq) that grasps the object where the target scene allows and carries it along the
+    demo's object motion. In the frame before the lift: each fingertip that touches in the demo (touch (T, F), the
+    hand's tip sites in order) goes to the nearest surface point whose fingertip would clear the table, the thumb's
+    traded for opposing the fingers (`opposition` m per unit of 1 + n_thumb . n_fingers), and fingers that would
+    press from above are left out; the grasp pose puts them `press` inside the surface (the PD servos then
+    squeeze), found with TargetSim.reach from the planned pose raised by `start_raise` (kinematic_first: reached
+    through the object first, then out of it), so that no other link is in the object or the table. Plan: the
+    planned hand rises straight up, moves to GRASP_HOVER above its open approach pose, descends to it, closes, and
+    from the lift on its root moves with the demo's object (fingers held). Planning only: the object moves in
+    simulation through contact alone."""
+    t_lift = demo_lift_frame(demo)
+    if t_lift is None or t_lift - 1 < GRASP_FRAMES:
+        raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame {GRASP_FRAMES} "
+                            f"(lift frame: {t_lift})")
+    tg = t_lift - 1
+    m, table_top = sim.model, sim.table_top
+    pos, quat = np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64)
+    mesh = trimesh.Trimesh(demo.object_vertices, demo.object_faces, process=False)
+    local, face = trimesh.sample.sample_surface_even(mesh, 6000, seed=seed)
+    R = qt.quat_to_mat_np(quat[tg])
+    surf, normal = local @ R.T + pos[tg], mesh.face_normals[face] @ R.T
+    reachable = (surf + GRASP_TIP_RADIUS * normal)[:, 2] > table_top + GRASP_TIP_RADIUS + 0.003
+    if not reachable.any():
+        raise qt.InputError("grasp synthesis: no point of the object's surface clears the table")
+    surf, normal = surf[reachable], normal[reachable]
+    kp = np.asarray(demo.hand_keypoints, np.float64)[tg, np.asarray(hand.human_keypoint_index)]
+    tips = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")]
+    thumb = [i for i in tips if hand.keypoint_sites[i] == "kp_tip_thumb"]
+    fingers = [i for k, i in enumerate(tips) if touch[tg, k] and i not in thumb]
+    chosen, normals = {}, []
+    for i in fingers:
+        j = int(np.argmin(np.linalg.norm(surf - kp[i], axis=1)))
+        if normal[j, 2] < 0.5:  # a fingertip on top would only press the object down
+            chosen[i] = j
+            normals.append(normal[j])
+    if not chosen or not thumb:
+        raise qt.InputError("grasp synthesis: needs a thumb and at least one finger touching the object's side")
+    n_fingers = np.mean(normals, 0) / np.linalg.norm(np.mean(normals, 0))
+    score = np.linalg.norm(surf - kp[thumb[0]], axis=1) + opposition * (1.0 + normal @ n_fingers)
+    chosen[thumb[0]] = int(np.argmin(score))
+    order = sorted(chosen)
+    sites = [int(sim.site_ids[i]) for i in order]
+    point, n = surf[[chosen[i] for i in order]], normal[[chosen[i] for i in order]]
+    hand_bodies = set(np.flatnonzero(sim.hand_body_mask).tolist())
+    start = q_plan[tg].copy()
+    start[2] += start_raise  # from above: the planned fingers are on and in the object's top
+    if kinematic_first:  # reach through the object first (only the table stops the hand), then get out of it
+        start, _ = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, hand_bodies, iters=100)
+    q_open, open_info = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300)
+    press_bodies = {int(m.site_bodyid[s]) for s in sites}
+    q_grasp, info = sim.reach(q_open, pos[tg], quat[tg], sites, point - press * n, press_bodies)
+    q_hover = q_open.copy()
+    q_hover[2] += GRASP_HOVER
+    q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over the object
+    q_rise[2] = max(q_hover[2], q_plan[0][2] + start_raise)
+    R_grasp = Rotation.from_euler("XYZ", q_grasp[3:6]).as_matrix()
+    keys = [(0, q_plan[0]), (3, q_rise), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
+    out = q_plan.copy()
+    for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
+        u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
+        out[t0:t1 + 1] = (1 - u) * q0 + u * q1
+    for t in range(tg + 1, len(out)):
+        D = qt.quat_to_mat_np(quat[t]) @ R.T  # the object's rotation since the grasp
+        out[t] = q_grasp
+        out[t, :3] = D @ (q_grasp[:3] - pos[tg]) + pos[t]
+        out[t, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
+    out[:, 3:6] = np.unwrap(out[:, 3:6], axis=0)
+    info.update(grasp_frame=tg, sites=[hand.keypoint_sites[i] for i in order],
+                open_site_err_mm=open_info["site_err_mm"])
+    return out, info
 
 
 # ==== REPLAY AND BUFFER ====
@@ -1539,7 +1704,7 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     """Quasi simulator of transfer.pt (its S, its last curriculum row) on the target scene's table, residual
     networks and control transformation, and the planned hand trajectory's start (transfer.pt's robot_qpos)."""
     targs = transfer.get("args", {}) or {}
-    table_top = float(sim.model.geom("table").size[2] + sim.model.geom("table").pos[2]) if sim.has_object else None
+    table_top = sim.table_top
     row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
                      table_z=table_top, table_row=row, sdf_spacing=float(targs.get("sdf_spacing", 0.004)))

@@ -208,6 +208,8 @@ def test_bad_input_exits_2_and_names_the_file(tmp_path, monkeypatch):
     make_transfer(tmp_path / "transfer.pt", qt.load_hand("eyesight"), box_demo(), grasp_ctrl())
     with pytest.raises(qt.InputError, match="needs --residual"):
         mt.main(mt.Args(transfer="transfer.pt", planner="gradient", run_name="x"))
+    with pytest.raises(qt.InputError, match="lift its object"):  # the box is never lifted: nothing to grasp for
+        mt.main(mt.Args(transfer="transfer.pt", grasp="synthesize", run_name="x"))
     assert not (tmp_path / "runs").exists()
 
 
@@ -264,3 +266,25 @@ def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
     assert groups["real"]["wall_s_transfer"] == 100.0
     md = (tmp_path / "summary.md").read_text()
     assert md.count("| a | shadow__mujoco__sampling |") == 1 and (tmp_path / "summary.png").is_file()
+
+
+def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monkeypatch):
+    """--grasp synthesize plans the grasp in the target scene (the candidates replayed, the best tracked) and says so;
+    --grasp auto keeps a recorded grasp whose fingertips clear the table."""
+    n = 20
+    demo = box_demo(n)
+    lift = np.clip((np.arange(n) - 12) / 8, 0, 1)
+    demo.object_pos = (demo.object_pos + np.outer(lift, [0.0, 0.0, 0.08])).astype(np.float32)
+    R = qt.quat_to_mat_np(demo.object_quat[0])
+    for k, side in ((4, [0.0, -0.03, 0.0]), (8, [0.01, 0.03, 0.0]), (12, [-0.01, 0.03, 0.0])):  # thumb vs two fingers
+        demo.hand_keypoints[:, k] = demo.object_pos + R @ side
+    make_transfer(tmp_path / "transfer.pt", hand, demo, grasp_ctrl(n))
+    monkeypatch.chdir(tmp_path)
+    common = dict(transfer="transfer.pt", planner="open-loop", video=False, grasp_press=(0.01,),
+                  grasp_opposition=(0.3,), grasp_start_raise=(0.03,))
+    out = mt.main(mt.Args(run_name="s", grasp="synthesize", **common))
+    assert out["grasp"] == "synthesized" and len(out["grasp_info"]["candidates"]) == 2
+    info = out["grasp_info"]
+    assert info["grasp_frame"] == mt.rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"]
+    assert out["replay_max_abs_err"] <= 1e-6
+    assert mt.main(mt.Args(run_name="a", grasp="auto", **common))["grasp"] == "demo"

@@ -62,3 +62,42 @@ def test_a_start_pose_inside_the_object_is_moved_out_of_it():
     assert before > 5.0 and after == 0.0 and moved.penetration_mm() < 0.5
     assert np.abs(moved.q0[:3] - q0[:3]).max() < 0.03  # moved out, not thrown away (an ill-conditioned step did)
     assert np.allclose(moved.object_pose()[0], demo.object_pos[0], atol=1e-6)
+
+
+def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
+    """DexMV 50:110's recorded fingers are under the lying bottle, inside the table: infeasible_grasp says so (and
+    not for TACO's), and synthesize_grasp plans fingertips on the bottle's sides, reached with no other link in the
+    bottle or the table, carried rigidly with the demo's bottle after the lift, without touching the simulation."""
+    import torch
+
+    import mpc_track as mt
+    import quasisim_transfer as qt
+
+    hand = qt.load_hand("shadow")
+    taco = qt.load_demo(str(data_dir / "taco" / "20231104_017.pkl"), "20:80")
+    demo = qt.load_demo(str(data_dir / "dexmv_relocate_mustard"), "50:110")
+    for d, infeasible in ((demo, True), (taco, False)):
+        sim = rt.build_target_sim(hand, d, q0=np.zeros(len(hand.joint_names)), start_clearance=-1.0)
+        touch = mt.Reference.from_demo(d, hand, 0.015).touch
+        assert rt.infeasible_grasp(d, hand, touch, sim.table_top, 0.01) is infeasible
+    q_plan, _ = qt.retarget(hand, demo.hand_keypoints)
+    sim = rt.build_target_sim(hand, demo, q0=q_plan[0])
+    state = sim.data.qpos.copy()
+    plan, info = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True)
+    assert np.array_equal(sim.data.qpos, state)
+    tg = info["grasp_frame"]
+    assert tg == rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"] and len(info["sites"]) >= 2
+    assert max(info["site_err_mm"]) < 2.0 and info["penetration_mm"] < 1.0, info
+    np.testing.assert_allclose(plan[0], q_plan[0])
+    fk = qt.TorchFK(hand)
+    x = fk.site_positions(torch.as_tensor(plan), list(hand.keypoint_sites)).numpy()
+    R = qt.quat_to_mat_np(demo.object_quat)
+    carried = np.einsum("tij,kj->tki", R[tg + 1:] @ R[tg].T, x[tg] - demo.object_pos[tg]) + \
+        demo.object_pos[tg + 1:, None]
+    np.testing.assert_allclose(x[tg + 1:], carried, atol=1e-6)
+    # the fingertips clear the table, and the thumb is across the bottle from the fingers
+    tips = {s: x[tg, i] for i, s in enumerate(hand.keypoint_sites) if s in info["sites"]}
+    assert min(p[2] for p in tips.values()) > sim.table_top + 0.003
+    centre = demo.object_pos[tg, :2]
+    fingers = np.mean([p[:2] for s, p in tips.items() if s != "kp_tip_thumb"], 0)
+    assert (tips["kp_tip_thumb"][:2] - centre) @ (fingers - centre) < 0
