@@ -95,11 +95,13 @@ class Args:
     grasp: Literal["auto", "demo", "synthesize"] = "auto"
     """demo: track the transferred plan's grasp; synthesize: replace it with one planned in the target scene
     (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb
-    opposing, closed before the demo's lift, then carried along the demo's object motion); auto: synthesize only
-    where the recorded grasp is infeasible: a fingertip touching the object before the lift is within
-    --grasp-clearance of the table (DexMV 50:110, whose fingers are under the lying bottle, inside the table)"""
-    grasp_clearance: float = 0.01
-    """auto: a touching human fingertip this near the table top (m) makes the recorded grasp infeasible"""
+    opposing, closed before the demo's lift, then carried along the demo's object motion); auto: where the demo
+    lifts its object but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less
+    than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if its open-loop replay
+    follows the demo better (DexMV 50:110, whose fingers are under the lying bottle, inside the table: every b22
+    transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm)"""
+    grasp_lifted: float = 0.15
+    """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01)
     """synthesized grasp candidates: their fingertip targets lie this far (m) inside the object's surface, so the PD
     servos squeeze it"""
@@ -262,11 +264,18 @@ def grasp_controls(corrected, hand, demo: Demo, q_plan: np.ndarray) -> np.ndarra
             torch.as_tensor(demo.object_quat, dtype=f64)).numpy()
 
 
+def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[float, float]:
+    """The MPC's tracking cost of an open-loop replay of ctrl in sim (a planning copy of the target MuJoCo), and how
+    far (m) the object rose above its start."""
+    r = rt.replay(sim, ctrl)
+    cost = tracking_cost(ref, np.arange(len(ctrl)), r["object_pos"], r["object_quat"], r["keypoints"], args)
+    return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max())
+
+
 def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
-    reaching through the object first or not),
-    each replayed open-loop in sim (a planning copy of the target MuJoCo; the evaluated one is built afresh): its
-    hand trajectory, PD targets and what was tried."""
+    reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, and
+    what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
     for press, opposition, start_raise, kinematic_first in itertools.product(
@@ -274,14 +283,13 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
                                       kinematic_first, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
-        r = rt.replay(sim, ctrl)
-        cost = float(tracking_cost(ref, np.arange(len(q)), r["object_pos"], r["object_quat"], r["keypoints"], args))
+        cost, rise = open_loop_cost(sim, ref, ctrl, args)
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
-                          open_loop_cost=cost, site_err_mm=info["site_err_mm"]))
+                          open_loop_cost=cost, rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
         if best is None or cost < best[0]:
             best = (cost, q, ctrl, info)
-    _, q, ctrl, info = best
-    return q, ctrl, dict(info, candidates=tried)
+    cost, q, ctrl, info = best
+    return q, ctrl, dict(info, open_loop_cost=cost, candidates=tried)
 
 
 # ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
@@ -824,16 +832,21 @@ def main(args: Args) -> dict:
     physics = rt.scene_physics(transfer, residual["args"] if residual is not None else None)
     ref = Reference.from_demo(demo, hand, args.contact_dist)
     q_nominal, grasp = nominal_qpos(transfer, residual), {"grasp": "demo"}
-    if args.grasp != "demo":
+    if args.grasp != "demo" and (args.grasp == "synthesize" or rt.demo_lift_frame(demo) is not None):
         plan_sim = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
-        if args.grasp == "synthesize" or rt.infeasible_grasp(demo, hand, ref.touch, plan_sim.table_top,
-                                                             args.grasp_clearance):
-            q_nominal, nominal, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
-            grasp = {"grasp": "synthesized", "grasp_info": info}
-            # the person's keypoints hold the infeasible grasp: the MPC follows the planned hand (MPJPE is still
-            # measured against the person)
-            sites = list(hand.keypoint_sites)
-            ref = replace(ref, keypoints=qt.TorchFK(hand).site_positions(torch.as_tensor(q_nominal), sites).numpy())
+        cost, rise = open_loop_cost(plan_sim, ref, nominal, args)
+        demo_rise = float(np.max(demo.object_pos[:, 2] - demo.object_pos[0][2]))
+        grasp["grasp_info"] = {"transferred_open_loop_cost": cost, "transferred_rise_cm": 100 * rise,
+                               "demo_rise_cm": 100 * demo_rise}
+        if args.grasp == "synthesize" or rise < args.grasp_lifted * demo_rise:
+            q, ctrl, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+            grasp["grasp_info"].update(info)
+            if args.grasp == "synthesize" or info["open_loop_cost"] < cost:
+                q_nominal, nominal, grasp["grasp"] = q, ctrl, "synthesized"
+                # the person's keypoints hold the grasp that failed: the MPC follows the planned hand (MPJPE is
+                # still measured against the person)
+                sites = list(hand.keypoint_sites)
+                ref = replace(ref, keypoints=qt.TorchFK(hand).site_positions(torch.as_tensor(q), sites).numpy())
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")

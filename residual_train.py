@@ -63,11 +63,11 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   (outward normal +z, 15-21 mm off) and the fingers under it (normal -z, up to 13 mm inside), i.e. inside the table
   it rests on; in MuJoCo every hand contact is then on the bottle's upper half (1.3-2.7 cm above its centre),
   pressing down with 2-27 N, and none below, so nothing can lift it. synthesize_grasp plans a grasp the scene
-  allows instead (mpc_track --grasp auto uses it where the recorded one is infeasible). TargetSim.reach, its
-  collision-aware IK, converges (site errors 0 mm, no penetration) in 6 of 6 b22 DexMV transfers x start heights 3
-  and 6 cm when it first reaches through the object and then out of it, against 7 of 12 reaching around it
-  directly. Executing a reached grasp is the weak part: the PD-driven hand follows the
-  plan to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off.
+  allows instead (mpc_track --grasp auto uses it where the transferred plan does not lift the object).
+  TargetSim.reach, its collision-aware IK, converges (site errors 0 mm, no penetration) in 6 of 6 b22 DexMV
+  transfers x start heights 3 and 6 cm when it first reaches through the object and then out of it, against 7 of
+  12 reaching around it directly. Executing a reached grasp is the weak part: the PD-driven hand follows the plan
+  to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """
@@ -927,7 +927,7 @@ def export_scene(spec: mujoco.MjSpec, out_dir: str) -> str:
 
 # a video-estimated grasp can put fingers inside the table (DexMV 50:110: under the lying bottle, 5-11 mm above the
 # table top, where a robot fingertip of ~1 cm radius cannot be); the target simulator then stops them on the
-# object's upper half and nothing lifts it
+# object's upper half and nothing lifts it (mpc_track --grasp auto notices it from an open-loop replay)
 GRASP_TIP_RADIUS = 0.010  # m: a robot fingertip's radius, roughly (Shadow, EyeSight)
 GRASP_LIFT = 0.01  # m: the demo object has been lifted once it is this far above its start
 GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their grasp points before closing
@@ -939,18 +939,6 @@ def demo_lift_frame(demo) -> int | None:
     """First frame at which the demo's object is GRASP_LIFT above its start (None: never lifted)."""
     up = np.flatnonzero(np.asarray(demo.object_pos)[:, 2] - demo.object_pos[0][2] > GRASP_LIFT)
     return int(up[0]) if len(up) else None
-
-
-def infeasible_grasp(demo, hand, touch: np.ndarray, table_top: float, clearance: float) -> bool:
-    """Whether a fingertip that touches the object in the frame before the lift is within clearance of the table
-    top: then no robot fingertip can be where the person's was."""
-    t = demo_lift_frame(demo)
-    if t is None or t < 1:
-        return False
-    kp = np.asarray(demo.hand_keypoints)[t - 1, np.asarray(hand.human_keypoint_index)]
-    tips = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")]
-    z = kp[tips, 2] - table_top
-    return bool((touch[t - 1] & (z < clearance)).any())
 
 
 def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,

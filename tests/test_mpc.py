@@ -270,7 +270,8 @@ def test_aggregate_groups_clips_into_means_and_success_rates(tmp_path):
 
 def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monkeypatch):
     """--grasp synthesize plans the grasp in the target scene (the candidates replayed, the best tracked) and says so;
-    --grasp auto keeps a recorded grasp whose fingertips clear the table."""
+    --grasp auto replans where the transferred plan does not lift what the demo lifts, and not where nothing is
+    lifted."""
     n = 20
     demo = box_demo(n)
     lift = np.clip((np.arange(n) - 12) / 8, 0, 1)
@@ -287,4 +288,9 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     info = out["grasp_info"]
     assert info["grasp_frame"] == mt.rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"]
     assert out["replay_max_abs_err"] <= 1e-6
-    assert mt.main(mt.Args(run_name="a", grasp="auto", **common))["grasp"] == "demo"
+    info = mt.main(mt.Args(run_name="a", grasp="auto", **common))["grasp_info"]  # the palm never lifts the box
+    assert info["transferred_rise_cm"] < 0.15 * info["demo_rise_cm"] and "candidates" in info
+    still = box_demo(n)
+    make_transfer(tmp_path / "still.pt", hand, still, grasp_ctrl(n))
+    out = mt.main(mt.Args(**dict(common, transfer="still.pt", run_name="b", grasp="auto")))
+    assert out["grasp"] == "demo" and "grasp_info" not in out  # nothing is lifted: nothing to replan

@@ -65,21 +65,17 @@ def test_a_start_pose_inside_the_object_is_moved_out_of_it():
 
 
 def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
-    """DexMV 50:110's recorded fingers are under the lying bottle, inside the table: infeasible_grasp says so (and
-    not for TACO's), and synthesize_grasp plans fingertips on the bottle's sides, reached with no other link in the
-    bottle or the table, carried rigidly with the demo's bottle after the lift, without touching the simulation."""
+    """DexMV 50:110's recorded fingers are under the lying bottle, inside the table: synthesize_grasp plans
+    fingertips on the bottle's sides, reached with no other link in the bottle or the table, carried rigidly with the
+    demo's bottle after the lift, without touching the simulation."""
     import torch
 
     import mpc_track as mt
     import quasisim_transfer as qt
 
     hand = qt.load_hand("shadow")
-    taco = qt.load_demo(str(data_dir / "taco" / "20231104_017.pkl"), "20:80")
     demo = qt.load_demo(str(data_dir / "dexmv_relocate_mustard"), "50:110")
-    for d, infeasible in ((demo, True), (taco, False)):
-        sim = rt.build_target_sim(hand, d, q0=np.zeros(len(hand.joint_names)), start_clearance=-1.0)
-        touch = mt.Reference.from_demo(d, hand, 0.015).touch
-        assert rt.infeasible_grasp(d, hand, touch, sim.table_top, 0.01) is infeasible
+    touch = mt.Reference.from_demo(demo, hand, 0.015).touch
     q_plan, _ = qt.retarget(hand, demo.hand_keypoints)
     sim = rt.build_target_sim(hand, demo, q0=q_plan[0])
     state = sim.data.qpos.copy()
