@@ -102,9 +102,11 @@ class Args:
     transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
-    grasp_press: tuple[float, ...] = (0.005, 0.01)
+    grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
     """synthesized grasp candidates: their fingertip targets lie this far (m) inside the object's surface, so the PD
-    servos squeeze it"""
+    servos squeeze it. The hand follows its plan only to 1.5-4 cm at the fingertips; b22's DexMV transfers,
+    open-loop, adding 0.02 and 0.04: EyeSight tseed 1 / 2 carry the bottle (rise 26 / 22 cm, before 0-2), Shadow
+    tseed 0 3.7 cm from it (before 3.3), the others still not lifted"""
     grasp_opposition: tuple[float, ...] = (0.1, 0.3)
     """synthesized grasp candidates: how far (m) the thumb's contact may move from the recorded thumb per unit of
     opposition gained (1 + n_thumb . n_fingers, 0 when the thumb pushes straight against the fingers)"""
