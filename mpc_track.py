@@ -266,18 +266,18 @@ def grasp_controls(corrected, hand, demo: Demo, q_plan: np.ndarray) -> np.ndarra
             torch.as_tensor(demo.object_quat, dtype=f64)).numpy()
 
 
-def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[float, float]:
-    """The MPC's tracking cost of an open-loop replay of ctrl in sim (a planning copy of the target MuJoCo), and how
-    far (m) the object rose above its start."""
+def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[float, float, np.ndarray]:
+    """The MPC's tracking cost of an open-loop replay of ctrl in sim (a planning copy of the target MuJoCo), how
+    far (m) the object rose above its start, and the replayed hand's keypoints (T, K, 3)."""
     r = rt.replay(sim, ctrl)
     cost = tracking_cost(ref, np.arange(len(ctrl)), r["object_pos"], r["object_quat"], r["keypoints"], args)
-    return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max())
+    return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max()), r["keypoints"]
 
 
 def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
-    reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, and
-    what was tried."""
+    reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, the
+    replayed hand's keypoints, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
     for press, opposition, start_raise, kinematic_first in itertools.product(
@@ -285,13 +285,13 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
                                       kinematic_first, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
-        cost, rise = open_loop_cost(sim, ref, ctrl, args)
+        cost, rise, keypoints = open_loop_cost(sim, ref, ctrl, args)
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
                           open_loop_cost=cost, rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
         if best is None or cost < best[0]:
-            best = (cost, q, ctrl, info)
-    cost, q, ctrl, info = best
-    return q, ctrl, dict(info, open_loop_cost=cost, candidates=tried)
+            best = (cost, q, ctrl, keypoints, info)
+    cost, q, ctrl, keypoints, info = best
+    return q, ctrl, keypoints, dict(info, open_loop_cost=cost, candidates=tried)
 
 
 # ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
@@ -836,19 +836,19 @@ def main(args: Args) -> dict:
     q_nominal, grasp = nominal_qpos(transfer, residual), {"grasp": "demo"}
     if args.grasp != "demo" and (args.grasp == "synthesize" or rt.demo_lift_frame(demo) is not None):
         plan_sim = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
-        cost, rise = open_loop_cost(plan_sim, ref, nominal, args)
+        cost, rise, _ = open_loop_cost(plan_sim, ref, nominal, args)
         demo_rise = float(np.max(demo.object_pos[:, 2] - demo.object_pos[0][2]))
         grasp["grasp_info"] = {"transferred_open_loop_cost": cost, "transferred_rise_cm": 100 * rise,
                                "demo_rise_cm": 100 * demo_rise}
         if args.grasp == "synthesize" or rise < args.grasp_lifted * demo_rise:
-            q, ctrl, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+            q, ctrl, keypoints, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
             grasp["grasp_info"].update(info)
             if args.grasp == "synthesize" or info["open_loop_cost"] < cost:
                 q_nominal, nominal, grasp["grasp"] = q, ctrl, "synthesized"
-                # the person's keypoints hold the grasp that failed: the MPC follows the planned hand (MPJPE is
-                # still measured against the person)
-                sites = list(hand.keypoint_sites)
-                ref = replace(ref, keypoints=qt.TorchFK(hand).site_positions(torch.as_tensor(q), sites).numpy())
+                # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the
+                # grasp's replay (its fingertips stopped by the object, not where the squeeze aims them inside it;
+                # MPJPE is still measured against the person)
+                ref = replace(ref, keypoints=keypoints)
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")
