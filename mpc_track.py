@@ -99,7 +99,10 @@ class Args:
     lifts its object but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less
     than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if its open-loop replay
     follows the demo better (DexMV 50:110, whose fingers are under the lying bottle, inside the table: every b22
-    transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm)"""
+    transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm). Measured on b22's DexMV
+    transfers (sampling, seed 0), trans cm / MPJPE mm, auto vs demo: Shadow tseeds 0 / 1 / 2 0.79 (S2 S3) / 19.5 /
+    19.3 vs 18.1 / 19.5 / 19.4, MPJPE 54 / 49 / 44 vs 28 / 18 / 19; EyeSight 16.0 (kept) / 18.7 / 18.5 vs 16.0 /
+    3.31 / 19.2: the first lift of the bottle, at the price of MPJPE against the person's infeasible hand"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)

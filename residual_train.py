@@ -932,7 +932,7 @@ GRASP_TIP_RADIUS = 0.010  # m: a robot fingertip's radius, roughly (Shadow, EyeS
 GRASP_LIFT = 0.01  # m: the demo object has been lifted once it is this far above its start
 GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their grasp points before closing
 GRASP_HOVER = 0.08  # m: the hand first rises this far above its approach pose, clear of the object's top
-GRASP_FRAMES = 8  # frames needed before the lift: rise (3), reshape over the object, descend (4), close (3)
+GRASP_FRAMES = 11  # frames the plan needs before the lift: rise 3, move over the object >= 1, descend 4, close 3
 
 
 def demo_lift_frame(demo) -> int | None:
