@@ -67,7 +67,7 @@ def test_point_triangle_distance_against_dense_samples():
     mesh = qt.trimesh.creation.icosphere(subdivisions=2, radius=0.05)
     p = np.random.default_rng(0).normal(size=(40, 3)) * 0.05
     exact = point_triangle_distance(p, mesh.triangles)
-    dense = np.linalg.norm(p[:, None] - mesh.sample(100000)[None], axis=-1).min(1)
+    dense = np.linalg.norm(p[:, None] - mesh.sample(100000, seed=0)[None], axis=-1).min(1)  # seeded: not flaky
     assert np.all(exact <= dense + 1e-9) and np.abs(exact - dense).max() < 2e-4
 
 
