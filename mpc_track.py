@@ -103,10 +103,6 @@ class Args:
     transfers (sampling, seed 0), trans cm / MPJPE mm, auto vs demo: Shadow tseeds 0 / 1 / 2 0.79 (S2 S3) / 19.5 /
     19.3 vs 18.1 / 19.5 / 19.4, MPJPE 54 / 49 / 44 vs 28 / 18 / 19; EyeSight 16.0 (kept) / 18.7 / 18.5 vs 16.0 /
     3.31 / 19.2: the first lift of the bottle, at the price of MPJPE against the person's infeasible hand"""
-    grasp_close_early: tuple[int, ...] = (0, 2)
-    """synthesized grasp candidates: the grasp closes this many frames before the frame before the demo's lift, and
-    holds. Open-loop on b22's DexMV Shadow transfers, closing 2 frames early: tseed 1 carries the bottle (rise 25 cm,
-    before 1.8 at most), tseed 2 3.6 cm (before 1.6); EyeSight tseed 1 replays worse (cost 8414 vs 6800)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -283,19 +279,18 @@ def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[f
 
 def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
-    --grasp-close-early x reaching through the object first or not) by open-loop replay in sim: its hand
-    trajectory, PD targets, the replayed hand's keypoints, and what was tried."""
+    reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, the
+    replayed hand's keypoints, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
-    for press, opposition, start_raise, kinematic_first, close_early in itertools.product(
-            args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True), args.grasp_close_early):
+    for press, opposition, start_raise, kinematic_first in itertools.product(
+            args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)):
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
-                                      kinematic_first, close_early, args.seed)
+                                      kinematic_first, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
         cost, rise, keypoints = open_loop_cost(sim, ref, ctrl, args)
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
-                          close_early=close_early, open_loop_cost=cost, rise_cm=100 * rise,
-                          site_err_mm=info["site_err_mm"]))
+                          open_loop_cost=cost, rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
         if best is None or cost < best[0]:
             best = (cost, q, ctrl, keypoints, info)
     cost, q, ctrl, keypoints, info = best

@@ -943,7 +943,7 @@ def demo_lift_frame(demo) -> int | None:
 
 def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,
                      opposition: float = 0.3, start_raise: float = 0.03, kinematic_first: bool = False,
-                     close_early: int = 0, seed: int = 0) -> tuple[np.ndarray, dict]:
+                     seed: int = 0) -> tuple[np.ndarray, dict]:
     """A hand trajectory (T, nq) that grasps the object where the target scene allows and carries it along the
     demo's object motion. In the frame before the lift: each fingertip that touches in the demo (touch (T, F), the
     hand's tip sites in order) goes to the nearest surface point whose fingertip would clear the table, the thumb's
@@ -951,16 +951,14 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     press from above are left out; the grasp pose puts them `press` inside the surface (the PD servos then
     squeeze), found with TargetSim.reach from the planned pose raised by `start_raise` (kinematic_first: reached
     through the object first, then out of it), so that no other link is in the object or the table. Plan: the
-    planned hand rises straight up, moves to GRASP_HOVER above its open approach pose, descends to it, closes
-    (`close_early` frames before the frame before the lift, then holds), and from the lift on its root moves with
-    the demo's object (fingers held). Planning only: the object moves in
+    planned hand rises straight up, moves to GRASP_HOVER above its open approach pose, descends to it, closes, and
+    from the lift on its root moves with the demo's object (fingers held). Planning only: the object moves in
     simulation through contact alone."""
     t_lift = demo_lift_frame(demo)
-    if t_lift is None or t_lift - 1 - close_early < GRASP_FRAMES:
-        raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame "
-                            f"{GRASP_FRAMES + close_early} (lift frame: {t_lift})")
+    if t_lift is None or t_lift - 1 < GRASP_FRAMES:
+        raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame {GRASP_FRAMES} "
+                            f"(lift frame: {t_lift})")
     tg = t_lift - 1
-    tc = tg - close_early
     m, table_top = sim.model, sim.table_top
     pos, quat = np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64)
     mesh = trimesh.Trimesh(demo.object_vertices, demo.object_faces, process=False)
@@ -1002,8 +1000,7 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over the object
     q_rise[2] = max(q_hover[2], q_plan[0][2] + start_raise)
     R_grasp = Rotation.from_euler("XYZ", q_grasp[3:6]).as_matrix()
-    keys = [(0, q_plan[0]), (3, q_rise), (tc - 7, q_hover), (tc - 3, q_open), (tc, q_grasp)]
-    keys += [(tg, q_grasp)] if tc < tg else []
+    keys = [(0, q_plan[0]), (3, q_rise), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
     out = q_plan.copy()
     for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
         u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]

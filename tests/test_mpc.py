@@ -282,7 +282,7 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     make_transfer(tmp_path / "transfer.pt", hand, demo, grasp_ctrl(n))
     monkeypatch.chdir(tmp_path)
     common = dict(transfer="transfer.pt", planner="open-loop", video=False, grasp_press=(0.01,),
-                  grasp_opposition=(0.3,), grasp_start_raise=(0.03,), grasp_close_early=(0,))
+                  grasp_opposition=(0.3,), grasp_start_raise=(0.03,))
     out = mt.main(mt.Args(run_name="s", grasp="synthesize", **common))
     assert out["grasp"] == "synthesized" and len(out["grasp_info"]["candidates"]) == 2
     info = out["grasp_info"]
