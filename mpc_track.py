@@ -283,8 +283,8 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
     replayed hand's keypoints, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
-    for press, opposition, start_raise, kinematic_first in itertools.product(
-            args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)):
+    grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)))
+    for press, opposition, start_raise, kinematic_first in tqdm(grid, desc="grasp candidates", leave=False):
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
                                       kinematic_first, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
@@ -295,6 +295,31 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
             best = (cost, q, ctrl, keypoints, info)
     cost, q, ctrl, keypoints, info = best
     return q, ctrl, keypoints, dict(info, open_loop_cost=cost, candidates=tried)
+
+
+def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, ref: Reference, q_nominal: np.ndarray,
+                 nominal: np.ndarray) -> tuple:
+    """--grasp: the hand plan (T, nq), its PD targets (T, nu), the MPC's reference and what was decided (the JSON's
+    grasp / grasp_info), searched in a planning copy of the target MuJoCo (the hand starting at q0, physics as
+    build_target_sim's keywords)."""
+    grasp = {"grasp": "demo"}
+    if args.grasp == "demo" or (args.grasp == "auto" and rt.demo_lift_frame(demo) is None):
+        return q_nominal, nominal, ref, grasp
+    plan_sim = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
+    cost, rise, _ = open_loop_cost(plan_sim, ref, nominal, args)
+    demo_rise = float(np.max(demo.object_pos[:, 2] - demo.object_pos[0][2]))
+    grasp["grasp_info"] = {"transferred_open_loop_cost": cost, "transferred_rise_cm": 100 * rise,
+                           "demo_rise_cm": 100 * demo_rise}
+    if args.grasp == "auto" and rise >= args.grasp_lifted * demo_rise:
+        return q_nominal, nominal, ref, grasp
+    q, ctrl, keypoints, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+    grasp["grasp_info"].update(info)
+    if args.grasp == "auto" and info["open_loop_cost"] >= cost:
+        return q_nominal, nominal, ref, grasp
+    # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the grasp's replay
+    # (its fingertips stopped by the object, not where the squeeze aims them inside it; MPJPE is still measured
+    # against the person)
+    return q, ctrl, replace(ref, keypoints=keypoints), dict(grasp, grasp="synthesized")
 
 
 # ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
@@ -836,22 +861,10 @@ def main(args: Args) -> dict:
     q0 = as_numpy(transfer["robot_qpos"])[0].astype(np.float64)
     physics = rt.scene_physics(transfer, residual["args"] if residual is not None else None)
     ref = Reference.from_demo(demo, hand, args.contact_dist)
-    q_nominal, grasp = nominal_qpos(transfer, residual), {"grasp": "demo"}
-    if args.grasp != "demo" and (args.grasp == "synthesize" or rt.demo_lift_frame(demo) is not None):
-        plan_sim = build_target_sim(hand, demo, sim="mujoco", q0=q0, **physics)
-        cost, rise, _ = open_loop_cost(plan_sim, ref, nominal, args)
-        demo_rise = float(np.max(demo.object_pos[:, 2] - demo.object_pos[0][2]))
-        grasp["grasp_info"] = {"transferred_open_loop_cost": cost, "transferred_rise_cm": 100 * rise,
-                               "demo_rise_cm": 100 * demo_rise}
-        if args.grasp == "synthesize" or rise < args.grasp_lifted * demo_rise:
-            q, ctrl, keypoints, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
-            grasp["grasp_info"].update(info)
-            if args.grasp == "synthesize" or info["open_loop_cost"] < cost:
-                q_nominal, nominal, grasp["grasp"] = q, ctrl, "synthesized"
-                # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the
-                # grasp's replay (its fingertips stopped by the object, not where the squeeze aims them inside it;
-                # MPJPE is still measured against the person)
-                ref = replace(ref, keypoints=keypoints)
+    t_grasp = time.time()
+    q_nominal, nominal, ref, grasp = choose_grasp(args, hand, demo, q0, physics, ref, nominal_qpos(transfer, residual),
+                                                  nominal)
+    grasp_wall_s = time.time() - t_grasp
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")
@@ -880,7 +893,7 @@ def main(args: Args) -> dict:
     out = summary(metrics[args.planner])
     stage_wall = {"transfer": transfer.get("wall_s"), "residual": residual_wall_s(args.residual)}
     stage_wall = {k: float(v) for k, v in stage_wall.items() if isinstance(v, int | float)}
-    stage_wall.update({p: trajs[p].wall_s for p in planners})
+    stage_wall.update({p: trajs[p].wall_s for p in planners}, grasp=grasp_wall_s)
     out.update(planner=args.planner, model=args.model if args.planner == "gradient" else "-", sim=args.sim,
                hand=hand.name, frames=demo.num_frames, run=name, demo=str(transfer.get("demo_path", "")),
                residual=args.residual, stage_wall_s=stage_wall, object_mass_kg=main_sim.object_mass, **grasp)
