@@ -353,8 +353,7 @@ class TargetSim:
         self.object_qpos_adr = int(m.jnt_qposadr[m.joint("object_free").id]) if self.has_object else -1
         self.object_geoms = np.flatnonzero(m.geom_bodyid == self.object_body) if self.has_object else np.zeros(0, int)
         self.object_mass = float(m.body_mass[self.object_body]) if self.has_object else 0.0
-        tg = m.geom("table") if self.has_object else None
-        self.table_top = float(tg.size[2] + tg.pos[2]) if self.has_object else None  # m
+        self.table_top = float(m.geom("table").size[2] + m.geom("table").pos[2]) if self.has_object else None  # m
         hand_bodies = np.unique(m.jnt_bodyid[self.joint_ids])
         root = hand_bodies[0]
         while m.body_parentid[root] != 0:
@@ -965,6 +964,7 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     local, face = trimesh.sample.sample_surface_even(mesh, 6000, seed=seed)
     R = qt.quat_to_mat_np(quat[tg])
     surf, normal = local @ R.T + pos[tg], mesh.face_normals[face] @ R.T
+    # a fingertip centred GRASP_TIP_RADIUS off the surface point, 3 mm above the table (reach keeps 2 mm)
     reachable = (surf + GRASP_TIP_RADIUS * normal)[:, 2] > table_top + GRASP_TIP_RADIUS + 0.003
     if not reachable.any():
         raise qt.InputError("grasp synthesis: no point of the object's surface clears the table")
