@@ -88,6 +88,17 @@ class Args:
     rot deg / trans cm / MPJPE mm at 0 -> 1: TACO 20:80 33.1 / 12.1 / 22 -> 25.8 / 9.5 / 47; DexMV 50:110 11.4 /
     19.6 / 20 -> 18.1 / 19.1 / 67 (w_keypoint 0.1); synthetic lift box 5.4 / 0.85 / 16 -> 5.0 / 0.69 / 14: it pulls
     the hand off the human's pose on the real clips without lifting their objects, so it is off by default"""
+    w_hold: float = 1.0
+    """weight of the hold term (sampling planner) of a synthesized grasp whose open-loop replay carried the object:
+    from the grasp frame on, the hand keypoints' mean distance, in the object's frame, from where they held it in
+    the replay ((distance / 1 cm)^2). Measured on b22's DexMV transfers (seed 0), rot deg / trans cm, 0 -> 1:
+    Shadow tseed 0 4.70 / 0.79 (S2 S3) -> 4.86 / 0.51 (S1 S2 S3); EyeSight tseeds 1 / 2 12.1 / 18.7, 10.8 / 18.5 ->
+    14.7 / 7.11, 10.9 / 9.74 (the bottle carried 40-50 frames instead of 6-10, then dropped). Where no candidate
+    carried it (Shadow tseeds 1, 2) a hold only dragged the bottle: 6.98 / 19.5 -> 8.72 / 17.9, 6.19 / 19.3 ->
+    13.7 / 21.7"""
+    hold_lost_cm: float = 5.0
+    """the hold term is dropped for the rest of the run once the object is this far (cm) from the demo's: the grip
+    is lost, and the hand should not chase a dropped object"""
     contact_dist: float = 0.015
     """human fingertip-to-surface distance (m) below which the demo counts the fingertip as touching"""
 
@@ -223,6 +234,8 @@ class Reference:
     tips: np.ndarray  # (F,) which keypoint sites are fingertips
     touch: np.ndarray  # (T, F) the matching human fingertip touches the object in the demo
     sdf: qt.SDFGrid  # the object's signed distance grid
+    hold_from: int | None = None  # frame from which the hand should hold the object as in hold_local
+    hold_local: np.ndarray | None = None  # (K, 3) keypoints in the object's frame of a grasp that held it
 
     @classmethod
     def from_demo(cls, demo: Demo, hand, contact_dist: float) -> Reference:
@@ -251,6 +264,10 @@ def tracking_cost(ref: Reference, frames: np.ndarray, obj_pos, obj_quat, keypoin
         tips, pos, quat = (np.nan_to_num(x, nan=1.0) for x in (keypoints[..., ref.tips, :], obj_pos, obj_quat))
         gap_cm = 100.0 * np.maximum(surface_distance(ref.sdf, tips, pos, quat), 0.0)
         per_frame = per_frame + args.w_contact * (ref.touch[frames] * gap_cm**2).sum(-1)
+    if args.w_hold > 0 and ref.hold_from is not None:
+        local = np.einsum("...ki,...ij->...kj", keypoints - obj_pos[..., None, :], qt.quat_to_mat_np(obj_quat))
+        slip_cm = 100.0 * np.linalg.norm(local - ref.hold_local, axis=-1).mean(-1)
+        per_frame = per_frame + args.w_hold * (frames >= ref.hold_from) * slip_cm**2
     return per_frame.sum(-1)
 
 
@@ -269,18 +286,18 @@ def grasp_controls(corrected, hand, demo: Demo, q_plan: np.ndarray) -> np.ndarra
             torch.as_tensor(demo.object_quat, dtype=f64)).numpy()
 
 
-def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[float, float, np.ndarray]:
+def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[float, float, dict]:
     """The MPC's tracking cost of an open-loop replay of ctrl in sim (a planning copy of the target MuJoCo), how
-    far (m) the object rose above its start, and the replayed hand's keypoints (T, K, 3)."""
+    far (m) the object rose above its start, and the replay (rt.replay)."""
     r = rt.replay(sim, ctrl)
     cost = tracking_cost(ref, np.arange(len(ctrl)), r["object_pos"], r["object_quat"], r["keypoints"], args)
-    return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max()), r["keypoints"]
+    return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max()), r
 
 
 def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
     reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, the
-    replayed hand's keypoints, and what was tried."""
+    open-loop replay, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
     grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)))
@@ -288,13 +305,13 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
                                       kinematic_first, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
-        cost, rise, keypoints = open_loop_cost(sim, ref, ctrl, args)
+        cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
                           open_loop_cost=cost, rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
         if best is None or cost < best[0]:
-            best = (cost, q, ctrl, keypoints, info)
-    cost, q, ctrl, keypoints, info = best
-    return q, ctrl, keypoints, dict(info, open_loop_cost=cost, candidates=tried)
+            best = (cost, q, ctrl, replayed, dict(info, rise_cm=100 * rise))
+    cost, q, ctrl, replayed, info = best
+    return q, ctrl, replayed, dict(info, open_loop_cost=cost, candidates=tried)
 
 
 def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, ref: Reference, q_nominal: np.ndarray,
@@ -312,14 +329,22 @@ def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, re
                            "demo_rise_cm": 100 * demo_rise}
     if args.grasp == "auto" and rise >= args.grasp_lifted * demo_rise:
         return q_nominal, nominal, ref, grasp
-    q, ctrl, keypoints, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+    q, ctrl, replayed, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
     grasp["grasp_info"].update(info)
     if args.grasp == "auto" and info["open_loop_cost"] >= cost:
         return q_nominal, nominal, ref, grasp
     # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the grasp's replay
     # (its fingertips stopped by the object, not where the squeeze aims them inside it; MPJPE is still measured
-    # against the person)
-    return q, ctrl, replace(ref, keypoints=keypoints), dict(grasp, grasp="synthesized")
+    # against the person). If the replay carried the object, the MPC is also asked to keep holding it as the replay
+    # did from the grasp frame on: its short look-ahead cannot see a drop coming, and trades the grip for the
+    # object's rotation (DexMV: the bottle dropped 20-30 frames after the lift)
+    ref = replace(ref, keypoints=replayed["keypoints"])
+    if info["rise_cm"] >= args.grasp_lifted * 100 * demo_rise:
+        t = info["grasp_frame"] + 1
+        kp, pos, quat = (replayed[k][t] for k in ("keypoints", "object_pos", "object_quat"))
+        ref = replace(ref, hold_from=info["grasp_frame"], hold_local=(kp - pos) @ qt.quat_to_mat_np(quat))
+    grasp["grasp_info"]["hold_from"] = ref.hold_from
+    return q, ctrl, ref, dict(grasp, grasp="synthesized")
 
 
 # ==== SAMPLING PLANNER (predictive sampling / MPPI over the target MuJoCo) ====
@@ -345,6 +370,7 @@ class SamplingPlanner:
         self.noise = actuator_noise_scale(self.model, args)
         self.lo, self.hi = actuator_limits(self.model)
         self.plan = np.stack([nominal[min(i, len(nominal) - 1)] for i in range(1, 1 + args.horizon)])
+        self.hold_released = None  # the frame at which the grip was found lost
 
     def __call__(self, n: int, sim) -> np.ndarray:
         """Controls for the step from frame n to n+1, planned from the evaluated simulation's current state."""
@@ -354,6 +380,10 @@ class SamplingPlanner:
         mujoco.mj_getState(self.model, data, state, self.spec)
         warm = data.qacc_warmstart.copy()
         nominal = self.nominal[frames]
+        if self.ref.hold_from is not None and n >= self.ref.hold_from:
+            obj_pos = data.qpos[self.obj_adr : self.obj_adr + 3]
+            if 100.0 * np.linalg.norm(obj_pos - self.ref.object_pos[n]) > a.hold_lost_cm:
+                self.ref, self.hold_released = replace(self.ref, hold_from=None), n
         prev = data.ctrl.copy()  # the targets held now: smoothness is measured from them
         for _ in range(a.iterations):
             eps = self.sample_noise()
@@ -885,6 +915,8 @@ def main(args: Args) -> dict:
             planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim, residual), hand,
                                       q_nominal, ref, args)
         trajs[p] = run_rollout(sim, p, nominal, planner)
+        if p == "sampling" and ref.hold_from is not None:
+            grasp["grasp_info"]["hold_released"] = planner.hold_released
         metrics[p] = trajectory_metrics(demo, hand, trajs[p])
         if p == args.planner:
             main_sim = sim

@@ -4,6 +4,7 @@ import json
 import pathlib
 import subprocess
 import sys
+from dataclasses import replace
 from types import SimpleNamespace
 
 import mujoco
@@ -287,6 +288,9 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     assert out["grasp"] == "synthesized" and len(out["grasp_info"]["candidates"]) == 2
     info = out["grasp_info"]
     assert info["grasp_frame"] == mt.rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"]
+    # the MPC is asked to hold the object only where the grasp's replay carried it
+    carried = info["rise_cm"] >= 0.15 * info["demo_rise_cm"]
+    assert info["hold_from"] == (info["grasp_frame"] if carried else None)
     assert out["replay_max_abs_err"] <= 1e-6
     info = mt.main(mt.Args(run_name="a", grasp="auto", **common))["grasp_info"]  # the palm never lifts the box
     assert info["transferred_rise_cm"] < 0.15 * info["demo_rise_cm"] and "candidates" in info
@@ -294,3 +298,24 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     make_transfer(tmp_path / "still.pt", hand, still, grasp_ctrl(n))
     out = mt.main(mt.Args(**dict(common, transfer="still.pt", run_name="b", grasp="auto")))
     assert out["grasp"] == "demo" and "grasp_info" not in out  # nothing is lifted: nothing to replan
+
+
+def test_the_hold_term_prices_slip_in_the_objects_frame():
+    """A hand that moves rigidly with the object pays nothing for holding it, wherever the object goes; one that
+    slides 1 cm over it pays w_hold per frame from the hold frame on, and nothing before."""
+    rng = np.random.default_rng(0)
+    T, K = 6, 5
+    pos = rng.normal(0.0, 0.1, (T, 3))
+    quat = rng.normal(size=(T, 4))
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    local = rng.normal(0.0, 0.05, (K, 3))
+    held = np.einsum("kj,tij->tki", local, qt.quat_to_mat_np(quat)) + pos[:, None]
+    ref = mt.Reference(pos, quat, held, np.arange(K), np.zeros((T, K), bool), None, hold_from=2, hold_local=local)
+    frames = np.arange(T)[None]
+    args = mt.Args(w_hold=0.7)
+    free = mt.tracking_cost(replace(ref, hold_from=None), frames, pos[None], quat[None], held[None], args)
+    assert mt.tracking_cost(ref, frames, pos[None], quat[None], held[None], args) == pytest.approx(free, abs=1e-9)
+    slid = held + np.einsum("j,tij->ti", [0.01, 0.0, 0.0], qt.quat_to_mat_np(quat))[:, None]
+    extra = mt.tracking_cost(ref, frames, pos[None], quat[None], slid[None], args) - mt.tracking_cost(
+        replace(ref, hold_from=None), frames, pos[None], quat[None], slid[None], args)
+    assert extra == pytest.approx(0.7 * (T - 2), rel=1e-9)
