@@ -109,11 +109,12 @@ class Args:
     opposing, closed before the demo's lift, then carried along the demo's object motion); auto: where the demo
     lifts its object but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less
     than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if its open-loop replay
-    follows the demo better (DexMV 50:110, whose fingers are under the lying bottle, inside the table: every b22
-    transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm). Measured on b22's DexMV
-    transfers (sampling, seed 0), trans cm / MPJPE mm, auto vs demo: Shadow tseeds 0 / 1 / 2 0.79 (S2 S3) / 19.5 /
-    19.3 vs 18.1 / 19.5 / 19.4, MPJPE 54 / 49 / 44 vs 28 / 18 / 19; EyeSight 16.0 (kept) / 18.7 / 18.5 vs 16.0 /
-    3.31 / 19.2: the first lift of the bottle, at the price of MPJPE against the person's infeasible hand"""
+    lifts the object too and follows the demo better (DexMV 50:110, whose fingers are under the lying bottle, inside
+    the table: every b22 transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm).
+    Measured on b22's DexMV transfers (sampling, seed 0), rot deg / trans cm / MPJPE mm, auto vs demo: Shadow
+    tseeds 0 / 1 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3) vs 15.0 / 18.1 / 28, 10.5 / 19.5 / 18; tseed 2
+    and EyeSight tseed 0 kept (no candidate lifts it); EyeSight tseeds 1 / 2 14.7 / 7.11 / 59, 10.9 / 9.74 / 60 vs
+    5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the person's infeasible hand"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -126,9 +127,10 @@ class Args:
     opposition gained (1 + n_thumb . n_fingers, 0 when the thumb pushes straight against the fingers)"""
     grasp_start_raise: tuple[float, ...] = (0.03, 0.06)
     """synthesized grasp candidates: the grasp pose is searched from the planned one raised this much (m), once
-    directly and once reached through the object first and then out of it. Every combination is planned and
-    replayed open-loop in a copy of the target MuJoCo; the one whose object follows the demo best (the MPC's
-    tracking cost) is tracked"""
+    directly and once reached through the object first and then out of it, and each closed once from an open pose
+    it is reached from and once by the fingers alone (the open pose is the grasp with its fingers opened: DexMV
+    Shadow tseed 1 lifts the bottle only so). Every combination is planned and replayed open-loop in a copy of the
+    target MuJoCo; the one whose object follows the demo best (the MPC's tracking cost) is tracked"""
 
     # ---- gradient planner ----
     grad_horizon: int = 3
@@ -296,18 +298,21 @@ def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[f
 
 def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
-    reaching through the object first or not) by open-loop replay in sim: its hand trajectory, PD targets, the
-    open-loop replay, and what was tried."""
+    reaching through the object first or not x closing by the fingers alone or not) by open-loop replay in sim: its
+    hand trajectory, PD targets, open-loop replay, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
-    grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)))
-    for press, opposition, start_raise, kinematic_first in tqdm(grid, desc="grasp candidates", leave=False):
+    grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True),
+                                  (False, True)))
+    for press, opposition, start_raise, kinematic_first, fingers_close in tqdm(grid, desc="grasp candidates",
+                                                                               leave=False):
         q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
-                                      kinematic_first, args.seed)
+                                      kinematic_first, fingers_close, args.seed)
         ctrl = grasp_controls(corrected, hand, demo, q)
         cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
-                          open_loop_cost=cost, rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
+                          fingers_close=fingers_close, open_loop_cost=cost, rise_cm=100 * rise,
+                          site_err_mm=info["site_err_mm"]))
         if best is None or cost < best[0]:
             best = (cost, q, ctrl, replayed, dict(info, rise_cm=100 * rise))
     cost, q, ctrl, replayed, info = best
@@ -331,7 +336,10 @@ def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, re
         return q_nominal, nominal, ref, grasp
     q, ctrl, replayed, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
     grasp["grasp_info"].update(info)
-    if args.grasp == "auto" and info["open_loop_cost"] >= cost:
+    lifted = info["rise_cm"] >= args.grasp_lifted * 100 * demo_rise
+    # a candidate that does not lift the object either can look better only by chance (b22's DexMV Shadow tseed 2:
+    # a lower cost, MPJPE 19 -> 109 mm)
+    if args.grasp == "auto" and (not lifted or info["open_loop_cost"] >= cost):
         return q_nominal, nominal, ref, grasp
     # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the grasp's replay
     # (its fingertips stopped by the object, not where the squeeze aims them inside it; MPJPE is still measured
@@ -339,7 +347,7 @@ def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, re
     # did from the grasp frame on: its short look-ahead cannot see a drop coming, and trades the grip for the
     # object's rotation (DexMV: the bottle dropped 20-30 frames after the lift)
     ref = replace(ref, keypoints=replayed["keypoints"])
-    if info["rise_cm"] >= args.grasp_lifted * 100 * demo_rise:
+    if lifted:
         t = info["grasp_frame"] + 1
         kp, pos, quat = (replayed[k][t] for k in ("keypoints", "object_pos", "object_quat"))
         ref = replace(ref, hold_from=info["grasp_frame"], hold_local=(kp - pos) @ qt.quat_to_mat_np(quat))

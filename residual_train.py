@@ -419,16 +419,18 @@ class TargetSim:
         return rows, gaps
 
     def reach(self, q: np.ndarray, obj_pos, obj_quat, sites, targets: np.ndarray, press_bodies: set = frozenset(),
-              iters: int = 150) -> tuple[np.ndarray, dict]:
+              iters: int = 150, fixed_root: bool = False) -> tuple[np.ndarray, dict]:
         """A hand pose near q whose sites reach targets (K, 3) with no hand body inside the object (press_bodies
         excepted: the fingertips meant to press into it) or the table, the object held at the given pose in a
         planning copy of the scene (the simulation itself is not touched). Damped least squares on the site errors
-        and the violated contacts, joint limits and couplings held. Returns q and the remaining site errors (mm)
-        and deepest penetration (mm)."""
+        and the violated contacts, joint limits and couplings held (fixed_root: the root too, only the fingers
+        move). Returns q and the remaining site errors (mm) and deepest penetration (mm)."""
         m, d = self.model, mujoco.MjData(self.model)
         lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
         driven = np.ones(len(q), bool)  # coupled joints follow their drivers (project_qpos), so they take no step
         driven[[c[0] for c in qt._hand_info(self.hand.spec_xml)["couplings"]]] = False
+        if fixed_root:
+            driven[:6] = False
         object_geoms, table = set(self.object_geoms.tolist()), {m.geom("table").id}
         damping = np.diag(self._max_step(0.02, 1e-3) ** 2 + 1e-6)  # Tikhonov: slides per m, hinges per rad
         max_step = self._max_step(0.003, 0.03)
@@ -942,14 +944,16 @@ def demo_lift_frame(demo) -> int | None:
 
 def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,
                      opposition: float = 0.3, start_raise: float = 0.03, kinematic_first: bool = False,
-                     seed: int = 0) -> tuple[np.ndarray, dict]:
+                     fingers_close: bool = False, seed: int = 0) -> tuple[np.ndarray, dict]:
     """A hand trajectory (T, nq) that grasps the object where the target scene allows and carries it along the
     demo's object motion. In the frame before the lift: each fingertip that touches in the demo (touch (T, F), the
     hand's tip sites in order) goes to the nearest surface point whose fingertip would clear the table, the thumb's
     traded for opposing the fingers (`opposition` m per unit of 1 + n_thumb . n_fingers), and fingers that would
     press from above are left out; the grasp pose puts them `press` inside the surface (the PD servos then
     squeeze), found with TargetSim.reach from the planned pose raised by `start_raise` (kinematic_first: reached
-    through the object first, then out of it), so that no other link is in the object or the table. Plan: the
+    through the object first, then out of it), so that no other link is in the object or the table; the grasp is
+    reached from the open pose (fingertips GRASP_APPROACH outside their points), or, `fingers_close`, the open pose
+    is the grasp with only the fingers opened, so that closing it moves no root joint. Plan: the
     planned hand rises straight up, moves to GRASP_HOVER above its open approach pose, descends to it, closes, and
     from the lift on its root moves with the demo's object (fingers held). Planning only: the object moves in
     simulation through contact alone."""
@@ -995,6 +999,9 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     q_open, open_info = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300)
     press_bodies = {int(m.site_bodyid[s]) for s in sites}
     q_grasp, info = sim.reach(q_open, pos[tg], quat[tg], sites, point - press * n, press_bodies)
+    if fingers_close:  # reached from the open pose, the root moved 1-10 cm and turned 7-57 deg (DexMV, Shadow)
+        q_open, open_info = sim.reach(q_grasp, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300,
+                                      fixed_root=True)
     q_hover = q_open.copy()
     q_hover[2] += GRASP_HOVER
     q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over the object

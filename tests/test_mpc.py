@@ -285,7 +285,7 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     common = dict(transfer="transfer.pt", planner="open-loop", video=False, grasp_press=(0.01,),
                   grasp_opposition=(0.3,), grasp_start_raise=(0.03,))
     out = mt.main(mt.Args(run_name="s", grasp="synthesize", **common))
-    assert out["grasp"] == "synthesized" and len(out["grasp_info"]["candidates"]) == 2
+    assert out["grasp"] == "synthesized" and len(out["grasp_info"]["candidates"]) == 4
     info = out["grasp_info"]
     assert info["grasp_frame"] == mt.rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"]
     # the MPC is asked to hold the object only where the grasp's replay carried it

@@ -97,3 +97,9 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     centre = demo.object_pos[tg, :2]
     fingers = np.mean([p[:2] for s, p in tips.items() if s != "kp_tip_thumb"], 0)
     assert (tips["kp_tip_thumb"][:2] - centre) @ (fingers - centre) < 0
+    # fingers_close: the same grasp, approached with the fingers opened from it, so closing it moves no root joint
+    closing, _ = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True,
+                                     fingers_close=True)
+    np.testing.assert_allclose(closing[tg:], plan[tg:])
+    np.testing.assert_allclose(closing[tg - 3:tg + 1, :6], np.repeat(plan[tg:tg + 1, :6], 4, axis=0), atol=1e-12)
+    assert np.abs(closing[tg - 3, 6:] - plan[tg, 6:]).max() > 0.1
