@@ -93,9 +93,7 @@ class Args:
     from the grasp frame on, the hand keypoints' mean distance, in the object's frame, from where they held it in
     the replay ((distance / 1 cm)^2). Measured on b22's DexMV transfers (seed 0), rot deg / trans cm, 0 -> 1:
     Shadow tseed 0 4.70 / 0.79 (S2 S3) -> 4.86 / 0.51 (S1 S2 S3); EyeSight tseeds 1 / 2 12.1 / 18.7, 10.8 / 18.5 ->
-    14.7 / 7.11, 10.9 / 9.74 (the bottle carried 40-50 frames instead of 6-10, then dropped). Where no candidate
-    carried it (Shadow tseeds 1, 2) a hold only dragged the bottle: 6.98 / 19.5 -> 8.72 / 17.9, 6.19 / 19.3 ->
-    13.7 / 21.7"""
+    14.7 / 7.11, 10.9 / 9.74 (the bottle carried 40-50 frames instead of 6-10, then dropped)"""
     hold_lost_cm: float = 5.0
     """the hold term is dropped for the rest of the run once the object is this far (cm) from the demo's: the grip
     is lost, and the hand should not chase a dropped object"""
@@ -108,13 +106,14 @@ class Args:
     (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb
     opposing, closed before the demo's lift, then carried along the demo's object motion); auto: where the demo
     lifts its object but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less
-    than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if its open-loop replay
-    lifts the object too and follows the demo better (DexMV 50:110, whose fingers are under the lying bottle, inside
-    the table: every b22 transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm).
+    than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if one of the candidates
+    lifts it by that much in its own replay (DexMV 50:110, whose fingers are under the lying bottle, inside the
+    table: every b22 transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm).
     Measured on b22's DexMV transfers (sampling, seed 0), rot deg / trans cm / MPJPE mm, auto vs demo: Shadow
-    tseeds 0 / 1 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3) vs 15.0 / 18.1 / 28, 10.5 / 19.5 / 18; tseed 2
-    and EyeSight tseed 0 kept (no candidate lifts it); EyeSight tseeds 1 / 2 14.7 / 7.11 / 59, 10.9 / 9.74 / 60 vs
-    5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the person's infeasible hand"""
+    tseeds 0 / 1 / 2 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3), 8.64 / 1.11 / 59 (S3) vs 15.0 / 18.1 / 28,
+    10.5 / 19.5 / 18, 9.53 / 19.5 / 19; EyeSight tseeds 0 / 1 / 2 21.8 / 13.4 / 62, 14.7 / 7.11 / 59, 10.9 / 9.74 /
+    60 vs 9.2 / 16.0 / 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the
+    person's infeasible hand"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -296,10 +295,11 @@ def open_loop_cost(sim, ref: Reference, ctrl: np.ndarray, args: Args) -> tuple[f
     return float(cost), float((r["object_pos"][:, 2] - r["object_pos"][0, 2]).max()), r
 
 
-def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray) -> tuple:
+def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.ndarray, min_rise: float) -> tuple:
     """The best of the synthesized grasp candidates (--grasp-press x --grasp-opposition x --grasp-start-raise x
-    reaching through the object first or not x closing by the fingers alone or not) by open-loop replay in sim: its
-    hand trajectory, PD targets, open-loop replay, and what was tried."""
+    reaching through the object first or not x closing by the fingers alone or not) by open-loop replay in sim (the
+    lowest cost of those that raise the object by min_rise (m), if any do): its hand trajectory, PD targets,
+    open-loop replay, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
     grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True),
@@ -313,9 +313,9 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
         tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
                           fingers_close=fingers_close, open_loop_cost=cost, rise_cm=100 * rise,
                           site_err_mm=info["site_err_mm"]))
-        if best is None or cost < best[0]:
-            best = (cost, q, ctrl, replayed, dict(info, rise_cm=100 * rise))
-    cost, q, ctrl, replayed, info = best
+        if best is None or (rise < min_rise, cost) < best[0]:
+            best = ((rise < min_rise, cost), q, ctrl, replayed, dict(info, rise_cm=100 * rise))
+    (_, cost), q, ctrl, replayed, info = best
     return q, ctrl, replayed, dict(info, open_loop_cost=cost, candidates=tried)
 
 
@@ -334,12 +334,13 @@ def choose_grasp(args: Args, hand, demo: Demo, q0: np.ndarray, physics: dict, re
                            "demo_rise_cm": 100 * demo_rise}
     if args.grasp == "auto" and rise >= args.grasp_lifted * demo_rise:
         return q_nominal, nominal, ref, grasp
-    q, ctrl, replayed, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal)
+    q, ctrl, replayed, info = plan_grasp(args, plan_sim, hand, demo, ref, q_nominal, args.grasp_lifted * demo_rise)
     grasp["grasp_info"].update(info)
     lifted = info["rise_cm"] >= args.grasp_lifted * 100 * demo_rise
-    # a candidate that does not lift the object either can look better only by chance (b22's DexMV Shadow tseed 2:
-    # a lower cost, MPJPE 19 -> 109 mm)
-    if args.grasp == "auto" and (not lifted or info["open_loop_cost"] >= cost):
+    # only a grasp that lifts the object is worth it (one that does not can look better only by chance: b22's DexMV
+    # Shadow tseed 2, a lower cost, MPJPE 19 -> 109 mm); but whether it beats the transferred plan open-loop says
+    # little of the MPC, which holds it (that tseed's lifting grasp, dearer open-loop than the plan: 19.5 -> 1.1 cm)
+    if args.grasp == "auto" and not lifted:
         return q_nominal, nominal, ref, grasp
     # the person's keypoints hold the grasp that failed: the MPC follows the hand as it moved in the grasp's replay
     # (its fingertips stopped by the object, not where the squeeze aims them inside it; MPJPE is still measured
