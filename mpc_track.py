@@ -302,19 +302,18 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
     open-loop replay, and what was tried."""
     best, tried = None, []
     corrected = rt.load_corrected_sim(args.residual) if args.residual else None
-    grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True),
-                                  (False, True)))
-    for press, opposition, start_raise, kinematic_first, fingers_close in tqdm(grid, desc="grasp candidates",
-                                                                               leave=False):
-        q, info = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
-                                      kinematic_first, fingers_close, args.seed)
-        ctrl = grasp_controls(corrected, hand, demo, q)
-        cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)
-        tried.append(dict(press=press, opposition=opposition, start_raise=start_raise, kinematic_first=kinematic_first,
-                          fingers_close=fingers_close, open_loop_cost=cost, rise_cm=100 * rise,
-                          site_err_mm=info["site_err_mm"]))
-        if best is None or (rise < min_rise, cost) < best[0]:
-            best = ((rise < min_rise, cost), q, ctrl, replayed, dict(info, rise_cm=100 * rise))
+    grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)))
+    for press, opposition, start_raise, kinematic_first in tqdm(grid, desc="grasp candidates", leave=False):
+        plans = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
+                                    kinematic_first, (False, True), args.seed)
+        for fingers_close, (q, info) in zip((False, True), plans, strict=True):
+            ctrl = grasp_controls(corrected, hand, demo, q)
+            cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)
+            tried.append(dict(press=press, opposition=opposition, start_raise=start_raise,
+                              kinematic_first=kinematic_first, fingers_close=fingers_close, open_loop_cost=cost,
+                              rise_cm=100 * rise, site_err_mm=info["site_err_mm"]))
+            if best is None or (rise < min_rise, cost) < best[0]:
+                best = ((rise < min_rise, cost), q, ctrl, replayed, dict(info, rise_cm=100 * rise))
     (_, cost), q, ctrl, replayed, info = best
     return q, ctrl, replayed, dict(info, open_loop_cost=cost, candidates=tried)
 

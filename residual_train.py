@@ -944,19 +944,20 @@ def demo_lift_frame(demo) -> int | None:
 
 def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,
                      opposition: float = 0.3, start_raise: float = 0.03, kinematic_first: bool = False,
-                     fingers_close: bool = False, seed: int = 0) -> tuple[np.ndarray, dict]:
-    """A hand trajectory (T, nq) that grasps the object where the target scene allows and carries it along the
-    demo's object motion. In the frame before the lift: each fingertip that touches in the demo (touch (T, F), the
-    hand's tip sites in order) goes to the nearest surface point whose fingertip would clear the table, the thumb's
-    traded for opposing the fingers (`opposition` m per unit of 1 + n_thumb . n_fingers), and fingers that would
-    press from above are left out; the grasp pose puts them `press` inside the surface (the PD servos then
-    squeeze), found with TargetSim.reach from the planned pose raised by `start_raise` (kinematic_first: reached
-    through the object first, then out of it), so that no other link is in the object or the table; the grasp is
-    reached from the open pose (fingertips GRASP_APPROACH outside their points), or, `fingers_close`, the open pose
-    is the grasp with only the fingers opened, so that closing it moves no root joint. Plan: the
-    planned hand rises straight up, moves to GRASP_HOVER above its open approach pose, descends to it, closes, and
-    from the lift on its root moves with the demo's object (fingers held). Planning only: the object moves in
-    simulation through contact alone."""
+                     fingers_close: tuple[bool, ...] = (False,), seed: int = 0) -> list[tuple[np.ndarray, dict]]:
+    """Hand trajectories (T, nq), one (with what was planned) per entry of `fingers_close`, that grasp the object
+    where the target scene allows and carry it along the demo's object motion. In the frame before the lift: each
+    fingertip that touches in the demo (touch (T, F), the hand's tip sites in order) goes to the nearest surface
+    point whose fingertip would clear the table, the thumb's traded for opposing the fingers (`opposition` m per
+    unit of 1 + n_thumb . n_fingers), and fingers that would press from above are left out; the grasp pose puts them
+    `press` inside the surface (the PD servos then squeeze), found with TargetSim.reach from the planned pose raised
+    by `start_raise` (kinematic_first: reached through the object first, then out of it), so that no other link is
+    in the object or the table; the grasp is reached from the open pose (fingertips GRASP_APPROACH outside their
+    points), or, where `fingers_close` is True, the open pose is the grasp with only the fingers opened, so that
+    closing it moves no root joint. Plan: the planned hand rises straight up, moves to GRASP_HOVER above its open
+    approach pose, descends to it, closes, and from the lift on its root moves with the demo's object (fingers
+    held). Planning only: the object moves in simulation through contact alone. Both closings share the grasp pose,
+    reached once."""
     t_lift = demo_lift_frame(demo)
     if t_lift is None or t_lift - 1 < GRASP_FRAMES:
         raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame {GRASP_FRAMES} "
@@ -999,28 +1000,36 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     q_open, open_info = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300)
     press_bodies = {int(m.site_bodyid[s]) for s in sites}
     q_grasp, info = sim.reach(q_open, pos[tg], quat[tg], sites, point - press * n, press_bodies)
-    if fingers_close:  # reached from the open pose, the root moved 1-10 cm and turned 7-57 deg (DexMV, Shadow)
-        q_open, open_info = sim.reach(q_grasp, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300,
-                                      fixed_root=True)
-    q_hover = q_open.copy()
-    q_hover[2] += GRASP_HOVER
-    q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over the object
-    q_rise[2] = max(q_hover[2], q_plan[0][2] + start_raise)
     R_grasp = Rotation.from_euler("XYZ", q_grasp[3:6]).as_matrix()
-    keys = [(0, q_plan[0]), (3, q_rise), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
-    out = q_plan.copy()
-    for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
-        u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
-        out[t0:t1 + 1] = (1 - u) * q0 + u * q1
-    for t in range(tg + 1, len(out)):
-        D = qt.quat_to_mat_np(quat[t]) @ R.T  # the object's rotation since the grasp
-        out[t] = q_grasp
-        out[t, :3] = D @ (q_grasp[:3] - pos[tg]) + pos[t]
-        out[t, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
-    out[:, 3:6] = np.unwrap(out[:, 3:6], axis=0)
-    info.update(grasp_frame=tg, sites=[hand.keypoint_sites[i] for i in order],
-                open_site_err_mm=open_info["site_err_mm"])
-    return out, info
+    info.update(grasp_frame=tg, sites=[hand.keypoint_sites[i] for i in order])
+
+    def plan(q_open: np.ndarray) -> np.ndarray:
+        q_hover = q_open.copy()
+        q_hover[2] += GRASP_HOVER
+        q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over it
+        q_rise[2] = max(q_hover[2], q_plan[0][2] + start_raise)
+        keys = [(0, q_plan[0]), (3, q_rise), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
+        out = q_plan.copy()
+        for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
+            u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
+            out[t0:t1 + 1] = (1 - u) * q0 + u * q1
+        for t in range(tg + 1, len(out)):
+            D = qt.quat_to_mat_np(quat[t]) @ R.T  # the object's rotation since the grasp
+            out[t] = q_grasp
+            out[t, :3] = D @ (q_grasp[:3] - pos[tg]) + pos[t]
+            out[t, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
+        out[:, 3:6] = np.unwrap(out[:, 3:6], axis=0)
+        return out
+
+    plans = []
+    for closing in fingers_close:
+        if closing:  # reached from the open pose, the root moved 1-10 cm and turned 7-57 deg (DexMV, Shadow)
+            q_from, from_info = sim.reach(q_grasp, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300,
+                                          fixed_root=True)
+        else:
+            q_from, from_info = q_open, open_info
+        plans.append((plan(q_from), dict(info, open_site_err_mm=from_info["site_err_mm"])))
+    return plans
 
 
 # ==== REPLAY AND BUFFER ====

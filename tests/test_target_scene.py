@@ -79,7 +79,8 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     q_plan, _ = qt.retarget(hand, demo.hand_keypoints)
     sim = rt.build_target_sim(hand, demo, q0=q_plan[0])
     state = sim.data.qpos.copy()
-    plan, info = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True)
+    (plan, info), (closing, _) = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True,
+                                                     fingers_close=(False, True))
     assert np.array_equal(sim.data.qpos, state)
     tg = info["grasp_frame"]
     assert tg == rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"] and len(info["sites"]) >= 2
@@ -98,8 +99,6 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     fingers = np.mean([p[:2] for s, p in tips.items() if s != "kp_tip_thumb"], 0)
     assert (tips["kp_tip_thumb"][:2] - centre) @ (fingers - centre) < 0
     # fingers_close: the same grasp, approached with the fingers opened from it, so closing it moves no root joint
-    closing, _ = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True,
-                                     fingers_close=True)
     np.testing.assert_allclose(closing[tg:], plan[tg:])
     np.testing.assert_allclose(closing[tg - 3:tg + 1, :6], np.repeat(plan[tg:tg + 1, :6], 4, axis=0), atol=1e-12)
     assert np.abs(closing[tg - 3, 6:] - plan[tg, 6:]).max() > 0.1
