@@ -1710,8 +1710,11 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     targs = transfer.get("args", {}) or {}
     table_top = sim.table_top
     row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
+    # the table is qt.TABLE_ROW, as in stages 1-2 (the hand's row as the table's, 100x softer, sank DexMV's resting
+    # bottle 1.3 mm into it and rolled it 4.5 deg in 10 frames: most of the analytic model's error at rest)
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
-                     table_z=table_top, table_row=row, sdf_spacing=float(targs.get("sdf_spacing", 0.004)))
+                     table_z=table_top, sdf_spacing=float(targs.get("sdf_spacing", 0.004)),
+                     contact_smoothing=float(targs.get("contact_smoothing", 5e-4)))
     qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
@@ -1914,7 +1917,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
 
 # ==== CHECKPOINT AND CORRECTED SIMULATOR FOR mpc_track.py ====
 
-RESIDUAL_VERSION = 2  # 2: the control transformation holds the PD gains and the grip
+RESIDUAL_VERSION = 3  # 2: the control transformation holds the PD gains and the grip; 3: the table is TABLE_ROW
 
 
 def load_transfer(path: str) -> dict:
@@ -1959,7 +1962,7 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
                             f"{RESIDUAL_VERSION}: rerun residual_train.py")
     qc = ck["quasi"]
     qs = qt.QuasiSim(qc["vertices"].numpy(), qc["faces"].numpy(), qc["fps"], substeps=qc["substeps"],
-                     table_z=qc["table_z"], table_row=qc["row"], sdf_spacing=qc["sdf_spacing"])
+                     table_z=qc["table_z"], sdf_spacing=qc["sdf_spacing"], contact_smoothing=qc["contact_smoothing"])
     qs.set_S(ck["S"])
     net = ck["networks"]
     residual = ResidualPhysics(ResidualConfig(**net["config"]), net["force_scale"]).double()
@@ -2047,7 +2050,7 @@ def main(args: Args) -> dict:
                         ct_subset=st.ct_subset),
               quasi=dict(vertices=torch.as_tensor(demo.object_vertices), faces=torch.as_tensor(demo.object_faces),
                          fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
-                         sdf_spacing=float(st.qs.sdf["spacing"])),
+                         sdf_spacing=float(st.qs.sdf["spacing"]), contact_smoothing=1.0 / st.qs.beta),
               log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"],
                        world_model_refined=wm_refined["mean"]))
     qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))

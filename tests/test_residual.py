@@ -281,6 +281,28 @@ def push_stage3(hand, sim_name="mujoco", **kw):
     return tr, rt.build_stage3(tr, hand, demo, sim, args), args
 
 
+def test_stage3_keeps_a_lying_cylinder_at_rest_on_the_stages_table(hand):
+    """Stage 3's quasi simulator has stages 1-2's table (TABLE_ROW) whatever the hand's last curriculum row is: with
+    that row as the table's (k_n 100x lower) DexMV's lying bottle sank 1.3 mm into it and rolled 4.5 deg in 10
+    frames. A 6 cm cylinder lying on the table, the hand far away, stays within 0.1 mm and 0.5 deg."""
+    lying = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
+    cyl = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=32, transform=lying)
+    tr = push_transfer(hand)
+    T = len(tr["robot_qpos"])
+    tr["demo"].update(object_vertices=torch.as_tensor(cyl.vertices, dtype=torch.float32),
+                      object_faces=torch.as_tensor(cyl.faces, dtype=torch.int32),
+                      object_pos=torch.tensor([[0.1, 0.0, 0.03]] * T))
+    tr["curriculum"] = [rt.qt.curriculum_rows("table4")[-1]]  # the stiffest hand row: k_n 4e4 (K_N_SCALE)
+    demo = rt.demo_of(tr, "push")
+    sim = rt.build_target_sim(hand, demo, "mujoco", q0=tr["robot_qpos"][0].numpy())
+    st = rt.build_stage3(tr, hand, demo, sim, rt.Args())
+    far = torch.full((11, 1, 3), 5.0, dtype=torch.float64)
+    with torch.no_grad():
+        out = st.qs.rollout(far, st.row, demo.object_pos[0], demo.object_quat[0], cull=False)
+    assert float((out["pos"] - out["pos"][0]).norm(dim=-1).max()) < 1e-4
+    assert float(rt._quat_err(out["quat"], out["quat"][:1].expand(11, 4))[1].max()) < 0.5
+
+
 def test_teacher_forcing_restarts_from_the_buffer(hand):
     """world_model_loss with reset_every k is the frame-weighted mean of free rollouts of k frames, each starting from
     the buffer's state; 0 is one free rollout through the window; and the restarts change the loss where the quasi sim
@@ -436,6 +458,7 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
     pts = torch.zeros(3, 5, 3, dtype=torch.float64) + torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
     roll = cs.rollout(pts, None, torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
     assert roll["pos"].shape == (3, 3) and torch.isfinite(roll["pos"]).all()
+    assert cs.qs.table_row == rt.qt.TABLE_ROW  # the stages' table, not the hand's row
     # the saved control transformation reproduces the checkpoint's refined controls
     with torch.no_grad():
         ctrl = cs.pd_targets(ck["q_plan"], ck["object_plan"]["pos"], ck["object_plan"]["quat"])
