@@ -113,7 +113,8 @@ class Args:
     tseeds 0 / 1 / 2 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3), 8.64 / 1.11 / 59 (S3) vs 15.0 / 18.1 / 28,
     10.5 / 19.5 / 18, 9.53 / 19.5 / 19; EyeSight tseeds 0 / 1 / 2 21.8 / 13.4 / 62, 14.7 / 7.11 / 59, 10.9 / 9.74 /
     60 vs 9.2 / 16.0 / 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the
-    person's infeasible hand"""
+    person's infeasible hand. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9 runs, and with
+    residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9 (session 15 note)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
