@@ -2713,7 +2713,7 @@ class QuasiSim(torch.nn.Module):
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,
-                 table_z: float | None = None, table_row: dict | None = None, density: float = 400.0,
+                 table_z: float | None = None, density: float = 400.0,
                  gravity: float = 9.81, sdf_spacing: float = 0.004, object_points: int = 128,
                  contact_smoothing: float = 5e-4, seed: int = 0):
         super().__init__()
@@ -2725,7 +2725,9 @@ class QuasiSim(torch.nn.Module):
         self.fps, self.substeps, self.gravity = float(fps), int(substeps), float(gravity)
         self.dt = 1.0 / (self.fps * self.substeps)
         self.table_z = table_z
-        self.table_row = table_row or TABLE_ROW
+        # every stage's table: stage 3 once took the hand's last curriculum row for it (100x softer), which sank
+        # DexMV's resting bottle 1.3 mm and rolled it 4.5 deg in 10 frames
+        self.table_row = TABLE_ROW
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
         self._grid = sdf_grid(self.sdf)

@@ -1710,8 +1710,6 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     targs = transfer.get("args", {}) or {}
     table_top = sim.table_top
     row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
-    # the table is qt.TABLE_ROW, as in stages 1-2 (the hand's row as the table's, 100x softer, sank DexMV's resting
-    # bottle 1.3 mm into it and rolled it 4.5 deg in 10 frames: most of the analytic model's error at rest)
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
                      table_z=table_top, sdf_spacing=float(targs.get("sdf_spacing", 0.004)),
                      contact_smoothing=float(targs.get("contact_smoothing", 5e-4)))

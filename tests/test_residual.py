@@ -458,7 +458,6 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
     pts = torch.zeros(3, 5, 3, dtype=torch.float64) + torch.tensor([0.5, 0.5, 0.5], dtype=torch.float64)
     roll = cs.rollout(pts, None, torch.tensor([0.1, 0.0, 0.05]), torch.tensor([1.0, 0, 0, 0]))
     assert roll["pos"].shape == (3, 3) and torch.isfinite(roll["pos"]).all()
-    assert cs.qs.table_row == rt.qt.TABLE_ROW  # the stages' table, not the hand's row
     # the saved control transformation reproduces the checkpoint's refined controls
     with torch.no_grad():
         ctrl = cs.pd_targets(ck["q_plan"], ck["object_plan"]["pos"], ck["object_plan"]["quat"])
