@@ -2725,9 +2725,6 @@ class QuasiSim(torch.nn.Module):
         self.fps, self.substeps, self.gravity = float(fps), int(substeps), float(gravity)
         self.dt = 1.0 / (self.fps * self.substeps)
         self.table_z = table_z
-        # every stage's table: stage 3 once took the hand's last curriculum row for it (100x softer), which sank
-        # DexMV's resting bottle 1.3 mm and rolled it 4.5 deg in 10 frames
-        self.table_row = TABLE_ROW
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
         self._grid = sdf_grid(self.sdf)
@@ -2808,7 +2805,9 @@ class QuasiSim(torch.nn.Module):
         step's constants."""
         obj = self.object_points if table_keep is None else self.object_points[table_keep]
         n_all, n_o = len(self.object_points), len(obj)
-        tab = self.table_row if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
+        # every stage's table is TABLE_ROW: stage 3 once took the hand's last curriculum row for it (100x softer),
+        # which sank DexMV's resting bottle 1.3 mm and rolled it 4.5 deg in 10 frames
+        tab = TABLE_ROW if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
         up = np.zeros((3, n_o))
         up[2] = 1.0
         per = {}

@@ -1361,7 +1361,7 @@ class CorrectedSim(torch.nn.Module):
     def __init__(self, qs, residual: ResidualPhysics, control: ControlTransform | None = None, row: dict | None = None):
         super().__init__()
         self.qs, self.residual, self.control = qs, residual, control
-        self.row = row if row is not None else qs.table_row
+        self.row = row if row is not None else qt.TABLE_ROW
         self.fps = qs.fps
 
     def set_hand(self, fk, point_body: torch.Tensor, point_local: torch.Tensor, ct_subset: torch.Tensor) -> None:
@@ -1712,7 +1712,7 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
                      table_z=table_top, sdf_spacing=float(targs.get("sdf_spacing", 0.004)),
-                     contact_smoothing=float(targs.get("contact_smoothing", 5e-4)))
+                     contact_smoothing=float(targs.get("contact_smoothing", qt.Args.contact_smoothing)))
     qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
