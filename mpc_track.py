@@ -113,8 +113,9 @@ class Args:
     tseeds 0 / 1 / 2 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3), 8.64 / 1.11 / 59 (S3) vs 15.0 / 18.1 / 28,
     10.5 / 19.5 / 18, 9.53 / 19.5 / 19; EyeSight tseeds 0 / 1 / 2 21.8 / 13.4 / 62, 14.7 / 7.11 / 59, 10.9 / 9.74 /
     60 vs 9.2 / 16.0 / 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the
-    person's infeasible hand. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9 runs, and with
-    residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9 (session 15 note)"""
+    person's infeasible hand. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9 runs, with
+    residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9, and 6 of 9 again with the grasp aimed at
+    the object's resting pose and carried along its smoothed motion (--grasp-carry-sigma; session 16 note)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -131,6 +132,11 @@ class Args:
     it is reached from and once by the fingers alone (the open pose is the grasp with its fingers opened: DexMV
     Shadow tseed 1 lifts the bottle only so). Every combination is planned and replayed open-loop in a copy of the
     target MuJoCo; the one whose object follows the demo best (the MPC's tracking cost) is tracked"""
+    grasp_carry_sigma: float = 2.0
+    """a synthesized grasp carries the object along the demo's motion low-passed with a Gaussian of this many frames
+    (0 = as recorded): DexMV's video-estimated bottle jitters 5-10 mm and up to 8 deg per frame, and a hand that
+    follows that rigidly shakes its grasp loose. DexMV Shadow, 3 transfer x 3 MPC seeds, sampling: S3 in 4 of 9
+    runs with 0, 6 of 9 with 2"""
 
     # ---- gradient planner ----
     grad_horizon: int = 3
@@ -306,7 +312,7 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
     grid = list(itertools.product(args.grasp_press, args.grasp_opposition, args.grasp_start_raise, (False, True)))
     for press, opposition, start_raise, kinematic_first in tqdm(grid, desc="grasp candidates", leave=False):
         plans = rt.synthesize_grasp(sim, hand, demo, q_plan, ref.touch, press, opposition, start_raise,
-                                    kinematic_first, (False, True), args.seed)
+                                    kinematic_first, (False, True), args.seed, args.grasp_carry_sigma)
         for fingers_close, (q, info) in zip((False, True), plans, strict=True):
             ctrl = grasp_controls(corrected, hand, demo, q)
             cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)

@@ -67,7 +67,13 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   TargetSim.reach, its collision-aware IK, converges (site errors 0 mm, no penetration) in 6 of 6 b22 DexMV
   transfers x start heights 3 and 6 cm when it first reaches through the object and then out of it, against 7 of
   12 reaching around it directly. Executing a reached grasp is the weak part: the PD-driven hand follows the plan
-  to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off.
+  to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off. Two things the video estimate
+  does to a grasp (session 16, DexMV Shadow, residual.pt v3, 3 transfer x 3 MPC seeds): aimed at the demo's bottle
+  at the grasp frame, which has drifted 0.8 cm sideways and 0.4 cm up from where the scene rests it, S3 in 3 of 9
+  runs; aimed at the resting pose, 4 of 9 (mean 13.2 deg / 3.07 cm); carried along the estimate's jitter (5-10 mm,
+  up to 8 deg per frame) the grasp shakes loose; along its smoothed motion (carry_sigma 2 frames) 6 of 9
+  (9.6 deg / 2.71 cm). Not kept: re-aiming at the bottle's pose in a first replay, and learning-control of the
+  approach's lag (root 25 -> 7 mm): neither lifted in more candidates.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """
@@ -89,6 +95,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 import pybullet as pb
+import scipy.ndimage
 import torch
 import trimesh
 import tyro
@@ -942,9 +949,23 @@ def demo_lift_frame(demo) -> int | None:
     return int(up[0]) if len(up) else None
 
 
+def smoothed_motion(pos: np.ndarray, quat: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """An object trajectory (T, 3), (T, 4 wxyz) low-passed with a Gaussian of sigma frames (quaternions sign-aligned
+    along the trajectory, filtered and renormalised; fine for the few degrees per frame of estimation jitter); sigma
+    0: unchanged. Why: a video estimate jitters (DexMV's bottle, resting before the lift: 5-10 mm and 0.5-8 deg per
+    frame), and a hand carrying the object rigidly along it shakes its own grasp loose."""
+    if sigma <= 0:
+        return pos, quat
+    flip = np.concatenate([[1.0], np.cumprod(np.sign(np.sum(quat[1:] * quat[:-1], -1) + 1e-12))])
+    q = scipy.ndimage.gaussian_filter1d(quat * flip[:, None], sigma, axis=0, mode="nearest")
+    return scipy.ndimage.gaussian_filter1d(pos, sigma, axis=0, mode="nearest"), \
+        q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
 def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.ndarray, press: float = 0.01,
                      opposition: float = 0.3, start_raise: float = 0.03, kinematic_first: bool = False,
-                     fingers_close: tuple[bool, ...] = (False,), seed: int = 0) -> list[tuple[np.ndarray, dict]]:
+                     fingers_close: tuple[bool, ...] = (False,), seed: int = 0, carry_sigma: float = 2.0
+                     ) -> list[tuple[np.ndarray, dict]]:
     """Hand trajectories (T, nq), one (with what was planned) per entry of `fingers_close`, that grasp the object
     where the target scene allows and carry it along the demo's object motion. In the frame before the lift: each
     fingertip that touches in the demo (touch (T, F), the hand's tip sites in order) goes to the nearest surface
@@ -956,8 +977,8 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     points), or, where `fingers_close` is True, the open pose is the grasp with only the fingers opened, so that
     closing it moves no root joint. Plan: the planned hand rises straight up, moves to GRASP_HOVER above its open
     approach pose, descends to it, closes, and from the lift on its root moves with the demo's object (fingers
-    held). Planning only: the object moves in simulation through contact alone. Both closings share the grasp pose,
-    reached once."""
+    held), its motion low-passed with a Gaussian of carry_sigma frames (smoothed_motion). Planning only: the object
+    moves in simulation through contact alone. Both closings share the grasp pose, reached once."""
     t_lift = demo_lift_frame(demo)
     if t_lift is None or t_lift - 1 < GRASP_FRAMES:
         raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame {GRASP_FRAMES} "
@@ -965,16 +986,22 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     tg = t_lift - 1
     m, table_top = sim.model, sim.table_top
     pos, quat = np.asarray(demo.object_pos, np.float64), np.asarray(demo.object_quat, np.float64)
+    # the grasp goes where the object rests in the scene, at its frame-0 pose until the hand touches it: the demo's
+    # estimated pose drifts before the lift (DexMV: 0.8 cm sideways and 0.4 cm up by the grasp frame), and grasps
+    # aimed there closed on a bottle that was not there
+    pos_g, quat_g = pos[0], quat[0]
+    R = qt.quat_to_mat_np(quat_g)
+    to_rest = R @ qt.quat_to_mat_np(quat[tg]).T
     mesh = trimesh.Trimesh(demo.object_vertices, demo.object_faces, process=False)
     local, face = trimesh.sample.sample_surface_even(mesh, 6000, seed=seed)
-    R = qt.quat_to_mat_np(quat[tg])
-    surf, normal = local @ R.T + pos[tg], mesh.face_normals[face] @ R.T
+    surf, normal = local @ R.T + pos_g, mesh.face_normals[face] @ R.T
     # a fingertip centred GRASP_TIP_RADIUS off the surface point, 3 mm above the table (reach keeps 2 mm)
     reachable = (surf + GRASP_TIP_RADIUS * normal)[:, 2] > table_top + GRASP_TIP_RADIUS + 0.003
     if not reachable.any():
         raise qt.InputError("grasp synthesis: no point of the object's surface clears the table")
     surf, normal = surf[reachable], normal[reachable]
-    kp = np.asarray(demo.hand_keypoints, np.float64)[tg, np.asarray(hand.human_keypoint_index)]
+    kp = (np.asarray(demo.hand_keypoints, np.float64)[tg, np.asarray(hand.human_keypoint_index)] - pos[tg]) \
+        @ to_rest.T + pos_g  # the person's hand, relative to the object, moved with it to the rest pose
     tips = [i for i, s in enumerate(hand.keypoint_sites) if s.startswith("kp_tip")]
     thumb = [i for i in tips if hand.keypoint_sites[i] == "kp_tip_thumb"]
     fingers = [i for k, i in enumerate(tips) if touch[tg, k] and i not in thumb]
@@ -996,11 +1023,13 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     start = q_plan[tg].copy()
     start[2] += start_raise  # from above: the planned fingers are on and in the object's top
     if kinematic_first:  # reach through the object first (only the table stops the hand), then get out of it
-        start, _ = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, hand_bodies, iters=100)
-    q_open, open_info = sim.reach(start, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300)
+        start, _ = sim.reach(start, pos_g, quat_g, sites, point + GRASP_APPROACH * n, hand_bodies, iters=100)
+    q_open, open_info = sim.reach(start, pos_g, quat_g, sites, point + GRASP_APPROACH * n, iters=300)
     press_bodies = {int(m.site_bodyid[s]) for s in sites}
-    q_grasp, info = sim.reach(q_open, pos[tg], quat[tg], sites, point - press * n, press_bodies)
+    q_grasp, info = sim.reach(q_open, pos_g, quat_g, sites, point - press * n, press_bodies)
     R_grasp = Rotation.from_euler("XYZ", q_grasp[3:6]).as_matrix()
+    pos_carry, quat_carry = smoothed_motion(pos, quat, carry_sigma)
+    R_carry = qt.quat_to_mat_np(quat_carry)
     info.update(grasp_frame=tg, sites=[hand.keypoint_sites[i] for i in order])
 
     def plan(q_open: np.ndarray) -> np.ndarray:
@@ -1014,9 +1043,9 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
             u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
             out[t0:t1 + 1] = (1 - u) * q0 + u * q1
         for t in range(tg + 1, len(out)):
-            D = qt.quat_to_mat_np(quat[t]) @ R.T  # the object's rotation since the grasp
+            D = R_carry[t] @ R_carry[tg].T  # the demo object's motion since the grasp
             out[t] = q_grasp
-            out[t, :3] = D @ (q_grasp[:3] - pos[tg]) + pos[t]
+            out[t, :3] = D @ (q_grasp[:3] - pos_g) + pos_g + pos_carry[t] - pos_carry[tg]
             out[t, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
         out[:, 3:6] = np.unwrap(out[:, 3:6], axis=0)
         return out
@@ -1024,7 +1053,7 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     plans = []
     for closing in fingers_close:
         if closing:  # reached from the open pose, the root moved 1-10 cm and turned 7-57 deg (DexMV, Shadow)
-            q_from, from_info = sim.reach(q_grasp, pos[tg], quat[tg], sites, point + GRASP_APPROACH * n, iters=300,
+            q_from, from_info = sim.reach(q_grasp, pos_g, quat_g, sites, point + GRASP_APPROACH * n, iters=300,
                                           fixed_root=True)
         else:
             q_from, from_info = q_open, open_info

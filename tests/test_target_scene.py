@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 import residual_train as rt
 
@@ -64,10 +65,36 @@ def test_a_start_pose_inside_the_object_is_moved_out_of_it():
     assert np.allclose(moved.object_pose()[0], demo.object_pos[0], atol=1e-6)
 
 
+def test_smoothed_motion_removes_jitter_and_ignores_quaternion_signs():
+    """The carried motion of a synthesized grasp: per-frame jitter on a smooth lift and turn is cut, the motion
+    itself kept, and a quaternion's sign (q and -q are one rotation) changes nothing."""
+    import quasisim_transfer as qt
+
+    rng = np.random.default_rng(0)
+    T = 60
+    s = np.linspace(0.0, 1.0, T)[:, None]
+    pos = np.hstack([0.1 * s, 0.0 * s, 0.3 * s**2])
+    quat = Rotation.from_rotvec(np.hstack([0 * s, 0 * s, 1.5 * s])).as_quat(scalar_first=True)
+    noisy_pos = pos + rng.normal(0, 0.005, pos.shape)
+    noisy_quat = (Rotation.from_rotvec(rng.normal(0, 0.05, (T, 3))) *
+                  Rotation.from_quat(quat, scalar_first=True)).as_quat(scalar_first=True)
+    flipped = noisy_quat * rng.choice([-1.0, 1.0], (T, 1))
+    p, q = rt.smoothed_motion(noisy_pos, noisy_quat, 2.0)
+    p2, q2 = rt.smoothed_motion(noisy_pos, flipped, 2.0)
+    np.testing.assert_allclose(p2, p)
+    np.testing.assert_allclose(np.abs(np.sum(q2 * q, -1)), 1.0, atol=1e-12)
+    inner = slice(5, T - 5)  # the ends are filtered against a held end value
+    assert np.abs(p - pos)[inner].max() < 0.5 * np.abs(noisy_pos - pos)[inner].max()
+    assert qt.rotation_error_deg(q, quat)[inner].mean() < 0.5 * qt.rotation_error_deg(noisy_quat, quat)[inner].mean()
+    same_p, same_q = rt.smoothed_motion(noisy_pos, noisy_quat, 0.0)
+    assert same_p is noisy_pos and same_q is noisy_quat
+
+
 def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     """DexMV 50:110's recorded fingers are under the lying bottle, inside the table: synthesize_grasp plans
-    fingertips on the bottle's sides, reached with no other link in the bottle or the table, carried rigidly with the
-    demo's bottle after the lift, without touching the simulation."""
+    fingertips on the bottle's sides where the scene rests it (its frame-0 pose, not the demo's estimate at the grasp
+    frame, which has drifted), reached with no other link in the bottle or the table, carried rigidly with the
+    demo's bottle motion after the lift (as recorded: carry_sigma=0), without touching the simulation."""
     import torch
 
     import mpc_track as mt
@@ -80,7 +107,7 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     sim = rt.build_target_sim(hand, demo, q0=q_plan[0])
     state = sim.data.qpos.copy()
     (plan, info), (closing, _) = rt.synthesize_grasp(sim, hand, demo, q_plan, touch, press=0.01, kinematic_first=True,
-                                                     fingers_close=(False, True))
+                                                     fingers_close=(False, True), carry_sigma=0.0)
     assert np.array_equal(sim.data.qpos, state)
     tg = info["grasp_frame"]
     assert tg == rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"] and len(info["sites"]) >= 2
@@ -88,14 +115,19 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     np.testing.assert_allclose(plan[0], q_plan[0])
     fk = qt.TorchFK(hand)
     x = fk.site_positions(torch.as_tensor(plan), list(hand.keypoint_sites)).numpy()
-    R = qt.quat_to_mat_np(demo.object_quat)
-    carried = np.einsum("tij,kj->tki", R[tg + 1:] @ R[tg].T, x[tg] - demo.object_pos[tg]) + \
-        demo.object_pos[tg + 1:, None]
+    pos, R = demo.object_pos, qt.quat_to_mat_np(demo.object_quat)
+    assert np.linalg.norm(pos[tg] - pos[0]) > 0.005  # the estimate drifts before the lift: a test of where it aims
+    grid = qt.sdf_grid(qt.build_object_sdf(demo.object_vertices, demo.object_faces))
+    sites = [hand.keypoint_sites.index(s) for s in info["sites"]]
+    at_rest = mt.surface_distance(grid, x[tg, sites], pos[0], demo.object_quat[0])
+    np.testing.assert_allclose(at_rest, -0.01, atol=0.002)  # press=0.01 inside the resting bottle's surface
+    carried = np.einsum("tij,kj->tki", R[tg + 1:] @ R[tg].T, x[tg] - pos[0]) + \
+        (pos[tg + 1:] - pos[tg] + pos[0])[:, None]
     np.testing.assert_allclose(x[tg + 1:], carried, atol=1e-6)
     # the fingertips clear the table, and the thumb is across the bottle from the fingers
     tips = {s: x[tg, i] for i, s in enumerate(hand.keypoint_sites) if s in info["sites"]}
     assert min(p[2] for p in tips.values()) > sim.table_top + 0.003
-    centre = demo.object_pos[tg, :2]
+    centre = pos[0, :2]
     fingers = np.mean([p[:2] for s, p in tips.items() if s != "kp_tip_thumb"], 0)
     assert (tips["kp_tip_thumb"][:2] - centre) @ (fingers - centre) < 0
     # fingers_close: the same grasp, approached with the fingers opened from it, so closing it moves no root joint
