@@ -2805,8 +2805,8 @@ class QuasiSim(torch.nn.Module):
         step's constants."""
         obj = self.object_points if table_keep is None else self.object_points[table_keep]
         n_all, n_o = len(self.object_points), len(obj)
-        # every stage's table is TABLE_ROW: stage 3 once took the hand's last curriculum row for it (100x softer),
-        # which sank DexMV's resting bottle 1.3 mm and rolled it 4.5 deg in 10 frames
+        # the table is TABLE_ROW in every stage, never the hand's curriculum row: that is up to 100x softer, and a
+        # resting object sinks into it (DexMV's bottle 1.3 mm, rolling 4.5 deg in 10 frames)
         tab = TABLE_ROW if self.table_z is not None else dict(k_n=0.0, k_d=0.0, k_f=0.0, mu=0.0)
         up = np.zeros((3, n_o))
         up[2] = 1.0

@@ -1042,11 +1042,10 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
         for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
             u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
             out[t0:t1 + 1] = (1 - u) * q0 + u * q1
-        for t in range(tg + 1, len(out)):
-            D = R_carry[t] @ R_carry[tg].T  # the demo object's motion since the grasp
-            out[t] = q_grasp
-            out[t, :3] = D @ (q_grasp[:3] - pos_g) + pos_g + pos_carry[t] - pos_carry[tg]
-            out[t, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
+        D = R_carry[tg + 1:] @ R_carry[tg].T  # (T - tg - 1, 3, 3): the demo object's motion since the grasp
+        out[tg + 1:] = q_grasp
+        out[tg + 1:, :3] = D @ (q_grasp[:3] - pos_g) + pos_g + pos_carry[tg + 1:] - pos_carry[tg]
+        out[tg + 1:, 3:6] = Rotation.from_matrix(D @ R_grasp).as_euler("XYZ")
         out[:, 3:6] = np.unwrap(out[:, 3:6], axis=0)
         return out
 
