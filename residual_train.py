@@ -129,6 +129,12 @@ class Args:
     """CoACD concavity threshold (smaller = more parts)"""
     object_friction: float = 1.0
     """sliding friction of the object and the table (the hand keeps its own)"""
+    impratio: float = 10.0
+    """MuJoCo's ratio of frictional to normal constraint impedance (PyBullet has no such setting). At MuJoCo's
+    default 1 friction is as soft as the normal contact, and a fingertip grasp lets its object creep and tilt out:
+    DexMV Shadow (synthesized grasp, sampling MPC), the 3 of 9 transfer x MPC seeds that lost S3 at 1 (bottle tilted
+    past 30 deg or dropped 20-30 frames after the lift) all reach S3 at 10. An elliptic friction cone did as well but
+    made the MPC 2.8x slower, so the cone stays pyramidal"""
     object_mass: float | None = None
     """object mass (kg); default: the transfer's --object-density times the volume of the collision geometry, the
     solid the mesh encloses (TACO bin 0.19 kg, DexMV bottle 0.28 kg at 400 kg/m^3). Not the quasi simulator's S.mass:
@@ -216,6 +222,7 @@ class Physics:
     object_collision: str = "auto"
     coacd_threshold: float = 0.08
     object_friction: float = 1.0
+    impratio: float = 10.0
     object_mass: float | None = None  # None: object_density times the collision geometry's volume
     object_density: float = 400.0
     table_size: float = 1.0
@@ -232,8 +239,9 @@ def physics_from_kwargs(**kw) -> Physics:
     phys = Physics(**{k: v for k, v in kw.items() if v is not None})
     if phys.object_collision not in COLLISION_METHODS:
         raise qt.InputError(f"object_collision must be one of {COLLISION_METHODS}, got {phys.object_collision!r}")
-    if not (phys.max_timestep > 0 and phys.object_density > 0 and (phys.object_mass is None or phys.object_mass > 0)):
-        raise qt.InputError("max_timestep, object_mass and object_density must be positive")
+    if not (phys.max_timestep > 0 and phys.object_density > 0 and phys.impratio > 0
+            and (phys.object_mass is None or phys.object_mass > 0)):
+        raise qt.InputError("max_timestep, impratio, object_mass and object_density must be positive")
     return phys
 
 
@@ -300,6 +308,7 @@ def build_scene_spec(hand, demo, phys: Physics) -> tuple[mujoco.MjSpec, dict]:
     spec.modelname = "target_scene"
     spec.option.gravity = [0.0, 0.0, -9.81]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.impratio = phys.impratio
     fps = float(demo.fps)
     steps = int(np.ceil(1.0 / (fps * phys.max_timestep) - 1e-9))
     spec.option.timestep = 1.0 / (fps * steps)
@@ -878,7 +887,7 @@ def scene_physics(transfer: dict, args: dict | None = None) -> dict:
     residual_train.py and mpc_track.py simulate the same scene."""
     args = args or {}
     phys = {k: args[k] for k in ("max_timestep", "object_collision", "coacd_threshold", "object_friction",
-                                 "start_clearance", "object_mass") if args.get(k) is not None}
+                                 "impratio", "start_clearance", "object_mass") if args.get(k) is not None}
     phys["object_density"] = float(transfer["args"].get("object_density", Physics.object_density))
     return phys
 
