@@ -115,7 +115,8 @@ class Args:
     60 vs 9.2 / 16.0 / 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the
     person's infeasible hand. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9 runs, with
     residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9, and 6 of 9 again with the grasp aimed at
-    the object's resting pose and carried along its smoothed motion (--grasp-carry-sigma; session 16 note)"""
+    the object's resting pose and carried along its smoothed motion (--grasp-carry-sigma; session 16 note), and 9 of
+    9 once the scene's friction is stiff (residual_train --impratio 10: the bottle no longer tilts out of the grip)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -135,8 +136,8 @@ class Args:
     grasp_carry_sigma: float = 2.0
     """a synthesized grasp carries the object along the demo's motion low-passed with a Gaussian of this many frames
     (0 = as recorded): DexMV's video-estimated bottle jitters 5-10 mm and up to 8 deg per frame, and a hand that
-    follows that rigidly shakes its grasp loose. DexMV Shadow, 3 transfer x 3 MPC seeds, sampling: S3 in 4 of 9
-    runs with 0, 6 of 9 with 2"""
+    follows that rigidly shakes its grasp loose. DexMV Shadow, 3 transfer x 3 MPC seeds, sampling, at impratio 1:
+    S3 in 4 of 9 runs with 0, 6 of 9 with 2"""
 
     # ---- gradient planner ----
     grad_horizon: int = 3

@@ -132,9 +132,10 @@ class Args:
     impratio: float = 10.0
     """MuJoCo's ratio of frictional to normal constraint impedance (PyBullet has no such setting). At MuJoCo's
     default 1 friction is as soft as the normal contact, and a fingertip grasp lets its object creep and tilt out:
-    DexMV Shadow (synthesized grasp, sampling MPC), the 3 of 9 transfer x MPC seeds that lost S3 at 1 (bottle tilted
-    past 30 deg or dropped 20-30 frames after the lift) all reach S3 at 10. An elliptic friction cone did as well but
-    made the MPC 2.8x slower, so the cone stays pyramidal"""
+    DexMV Shadow (synthesized grasp, sampling MPC on the same residual.pt files), the 3 of 9 transfer x MPC seeds that
+    lost S3 at 1 (the bottle tilted past 30 deg or dropped 20-30 frames after the lift) all reach S3 at 10, mean
+    9.6 deg / 2.71 cm -> 7.8 / 1.03, for ~13 % more time per step. An elliptic friction cone held as well but made
+    the MPC 2x slower, so the cone stays pyramidal"""
     object_mass: float | None = None
     """object mass (kg); default: the transfer's --object-density times the volume of the collision geometry, the
     solid the mesh encloses (TACO bin 0.19 kg, DexMV bottle 0.28 kg at 400 kg/m^3). Not the quasi simulator's S.mass:
