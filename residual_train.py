@@ -72,8 +72,10 @@ Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual
   at the grasp frame, which has drifted 0.8 cm sideways and 0.4 cm up from where the scene rests it, S3 in 3 of 9
   runs; aimed at the resting pose, 4 of 9 (mean 13.2 deg / 3.07 cm); carried along the estimate's jitter (5-10 mm,
   up to 8 deg per frame) the grasp shakes loose; along its smoothed motion (carry_sigma 2 frames) 6 of 9
-  (9.6 deg / 2.71 cm). Not kept: re-aiming at the bottle's pose in a first replay, and learning-control of the
-  approach's lag (root 25 -> 7 mm): neither lifted in more candidates.
+  (9.6 deg / 2.71 cm). All of that at MuJoCo's soft default friction (impratio 1), in which the lifted bottle also
+  tilted out of the grip; at the scene's impratio 10, 9 of 9 (7.8 deg / 1.03 cm). Not kept: re-aiming at the
+  bottle's pose in a first replay, and learning-control of the approach's lag (root 25 -> 7 mm): neither lifted in
+  more candidates.
 - torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
   on the shared machine).
 """

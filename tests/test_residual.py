@@ -438,6 +438,7 @@ def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectories(hand, va
     ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))[:, :5]
     buf = rt.ReplayBuffer(15)
     buf.add(rt.collect(st.sim, ctrls), ctrls)
+    start = [p.detach().clone() for p in st.corrected.residual.parameters()]
     opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-1)
     fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0), SimpleNamespace(add_scalar=lambda *a: None),
                              0, val_length=5, val_every=5, reset_every=1, val_rollouts=val_rollouts)
@@ -447,7 +448,8 @@ def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectories(hand, va
     if val_rollouts == 2:
         assert fit["last"] < 0.97 * fit["first"] and fit["kept_step"] > 0
     else:
-        assert fit["last"] == fit["first"] and fit["kept_step"] == 0 and fit["train_mean"] < fit["first"]
+        assert fit["last"] == fit["first"] and fit["kept_step"] == 0
+        assert all(torch.equal(p, q) for p, q in zip(st.corrected.residual.parameters(), start, strict=True))
 
 
 def test_collect_matches_sequential_stepping(hand):
