@@ -201,9 +201,11 @@ class Args:
     target's at it, so a kinematic plan barely touches there). See the module notes for the measurement"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
-    eval_rollouts: int = 3
+    eval_rollouts: int = 8
     """held-out target rollouts (fresh noise) for the world-model accuracy figures (one rollout's mean is made by a
-    handful of its lift windows)"""
+    handful of its lift windows). With 3 the figure is a noisy judge: DexMV Shadow, session 17's transfer.pt files,
+    trans / rot cut at 3 -> 8 rollouts (same fit): tseed 0 +46 / +66 % -> +36 / +62 %, tseed 2 0 / -5 % -> +11 /
+    +4 %; 8 costs ~4 s more"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
