@@ -166,7 +166,11 @@ class Args:
     reset_every: int = 3
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
     many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
-    roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not"""
+    roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not. At 10
+    (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out rollouts, trans /
+    rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %, +11 / +4 -> +26 /
+    +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator); stage 3 DexMV
+    tseed 2 84 -> 135 s (each beside one other job): no single setting serves both clips"""
     val_rollouts: int = 3
     """buffer trajectories (the newest) held out for the world-model fit's early stopping: the networks keep the
     state with the lowest loss on them. Measured on the 8 real-clip rows x seeds 0, 1 (session 6 note): 1 (the old
