@@ -209,7 +209,7 @@ class Args:
     """held-out target rollouts (fresh noise) for the world-model accuracy figures (one rollout's mean is made by a
     handful of its lift windows). With 3 the figure is a noisy judge: DexMV Shadow, session 17's transfer.pt files,
     trans / rot cut at 3 -> 8 rollouts (same fit): tseed 0 +46 / +66 % -> +36 / +62 %, tseed 2 0 / -5 % -> +11 /
-    +4 %; 8 costs ~4 s more"""
+    +4 %; DexMV EyeSight +22 / +31 % -> -25 / -4 % (3 rollouts even got the sign wrong); 8 costs ~4 s more"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
