@@ -101,6 +101,14 @@ class Args:
     """object SDF grid spacing [m]"""
     contact_smoothing: float = 5e-4
     """width [m] of the softplus that switches hand contact on at d_c (gradients reach points that near)"""
+    contact_skin: float = 0.003
+    """the hand meets the object this far [m] outside its mesh (the SDF minus a constant, in every row; penetration
+    figures are depths below this skin). Without it a wall thinner than about one --sdf-spacing is invisible at
+    d_c = 0: trilinear interpolation between grid nodes on its two sides never goes negative (the TACO bin's ~1 mm
+    walls read >= +0.5 mm on the 4 mm grid), so Table 4's last two rows hold the bin by 5-9 points and drop it.
+    Measured, Shadow, final row, transfer seeds 0 / 1 / 2, trans cm (rot deg): skin 0 -> 3 mm: TACO 10.9 / 11.0 /
+    11.8 -> 4.3 / 5.2 / 5.3 (33 -> 34 mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (22 -> 33 mean: the bottle
+    is now carried, not left on the table); at 5 mm TACO 2.2 / 3.6 (seeds 0 / 1) but DexMV 3.3 / 2.3 / 14.7"""
     object_density: float = 400.0
     """kg/m^3 on the object's convex-hull volume: the initial mass of S (identified afterwards)"""
     num_points: int = 1000
@@ -2188,9 +2196,10 @@ class Contacts(NamedTuple):
     kdt: np.ndarray  # dt k_n + k_d
 
 
-def sdf_grid(sdf: dict) -> SDFGrid:
-    """The lookup form of a build_object_sdf grid: (distance, gradient) per voxel as one (V, 4) table, for _sdf_eval."""
-    vals = np.concatenate([sdf["values"][..., None], sdf["grad"]], -1).astype(np.float64)
+def sdf_grid(sdf: dict, skin: float = 0.0) -> SDFGrid:
+    """The lookup form of a build_object_sdf grid: (distance, gradient) per voxel as one (V, 4) table, for _sdf_eval;
+    `skin` [m] moves the zero level that far outward."""
+    vals = np.concatenate([sdf["values"][..., None] - skin, sdf["grad"]], -1).astype(np.float64)
     shape = np.array(vals.shape[:3])
     return SDFGrid(table=np.ascontiguousarray(vals.reshape(-1, 4)), spacing=float(sdf["spacing"]),
                    origin=np.ascontiguousarray(sdf["origin"], np.float64), hi=shape - 1.0,
@@ -2709,13 +2718,14 @@ class QuasiSim(torch.nn.Module):
     Learnable S (log-parametrised, positive): mass, inertia_diag (principal, in the mesh frame, about the centre of
     mass), lin_damping [N s/m], ang_damping [N m s]. Poses in and out are the object mesh frame's (pos, wxyz quat);
     internally the state is the centre of mass's. `rollout` is differentiable wrt hand points (hence controls) and S.
-    float64 throughout (the inner loop is numba-compiled float64).
+    float64 throughout (the inner loop is numba-compiled float64). The hand's contact surface is the mesh moved
+    `contact_skin` [m] outward (Args.contact_skin: walls thinner than the grid); the table meets the hull itself.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, fps: float, substeps: int = 1,
                  table_z: float | None = None, density: float = 400.0,
                  gravity: float = 9.81, sdf_spacing: float = 0.004, object_points: int = 128,
-                 contact_smoothing: float = 5e-4, seed: int = 0):
+                 contact_smoothing: float = 5e-4, contact_skin: float = 0.0, seed: int = 0):
         super().__init__()
         f64 = torch.float64
         mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=False)
@@ -2727,7 +2737,8 @@ class QuasiSim(torch.nn.Module):
         self.table_z = table_z
         self.beta = 1.0 / contact_smoothing
         self.sdf = build_object_sdf(mesh.vertices, mesh.faces, spacing=sdf_spacing, seed=seed)
-        self._grid = sdf_grid(self.sdf)
+        self.skin = float(contact_skin)
+        self._grid = sdf_grid(self.sdf, self.skin)
         self.register_buffer("com_local", torch.tensor(hull.center_mass, dtype=f64))
         hv = hull.vertices
         if len(hv) > object_points:  # farthest-point subset keeps the extremes (the lowest point meets the table)
@@ -3109,7 +3120,8 @@ class TransferProblem:
         self.table_z = float((demo.object_vertices @ R0.T + demo.object_pos[0])[:, 2].min())
         self.sim = QuasiSim(demo.object_vertices, demo.object_faces, fps=demo.fps, substeps=args.substeps,
                             table_z=self.table_z, density=args.object_density,
-                            sdf_spacing=args.sdf_spacing, contact_smoothing=args.contact_smoothing, seed=args.seed)
+                            sdf_spacing=args.sdf_spacing, contact_smoothing=args.contact_smoothing,
+                            contact_skin=args.contact_skin, seed=args.seed)
         f64 = torch.float64
         self.ref_pos = torch.as_tensor(demo.object_pos, dtype=f64)
         self.ref_quat = torch.as_tensor(demo.object_quat, dtype=f64)
@@ -3379,7 +3391,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 curriculum=rows, curriculum_log=state["log"], stopped_at=stopped_at, metrics=metrics, wall_s=wall,
                 hand_point_body=body, hand_point_local=local.float(),
                 sim=dict(table_z=prob.table_z, substeps=args.substeps, sdf_spacing=args.sdf_spacing,
-                         contact_smoothing=args.contact_smoothing))
+                         contact_smoothing=args.contact_smoothing, contact_skin=args.contact_skin))
     ckpt["S"] = {k: v.detach().float() for k, v in ckpt["S"].items()}
     save_checkpoint(ckpt, os.path.join(run_dir, "transfer.pt"))
     if args.video:

@@ -1758,7 +1758,8 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     row = dict(transfer["curriculum"][-1]) if transfer.get("curriculum") else None
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
                      table_z=table_top, sdf_spacing=float(targs.get("sdf_spacing", 0.004)),
-                     contact_smoothing=float(targs.get("contact_smoothing", qt.Args.contact_smoothing)))
+                     contact_smoothing=float(targs.get("contact_smoothing", qt.Args.contact_smoothing)),
+                     contact_skin=float(targs.get("contact_skin", 0.0)))
     qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
@@ -2006,7 +2007,8 @@ def load_corrected_sim(residual_path: str) -> CorrectedSim:
                             f"{RESIDUAL_VERSION}: rerun residual_train.py")
     qc = ck["quasi"]
     qs = qt.QuasiSim(qc["vertices"].numpy(), qc["faces"].numpy(), qc["fps"], substeps=qc["substeps"],
-                     table_z=qc["table_z"], sdf_spacing=qc["sdf_spacing"], contact_smoothing=qc["contact_smoothing"])
+                     table_z=qc["table_z"], sdf_spacing=qc["sdf_spacing"], contact_smoothing=qc["contact_smoothing"],
+                     contact_skin=qc.get("contact_skin", 0.0))
     qs.set_S(ck["S"])
     net = ck["networks"]
     residual = ResidualPhysics(ResidualConfig(**net["config"]), net["force_scale"]).double()
@@ -2094,7 +2096,8 @@ def main(args: Args) -> dict:
                         ct_subset=st.ct_subset),
               quasi=dict(vertices=torch.as_tensor(demo.object_vertices), faces=torch.as_tensor(demo.object_faces),
                          fps=float(demo.fps), substeps=st.qs.substeps, table_z=table_z, row=dict(st.row),
-                         sdf_spacing=float(st.qs.sdf["spacing"]), contact_smoothing=1.0 / st.qs.beta),
+                         sdf_spacing=float(st.qs.sdf["spacing"]), contact_smoothing=1.0 / st.qs.beta,
+                         contact_skin=st.qs.skin),
               log=dict(history=res["history"], timing=res["timing"], world_model=wm["mean"],
                        world_model_refined=wm_refined["mean"]))
     qt.save_checkpoint(ck, os.path.join(out_dir, "residual.pt"))

@@ -120,6 +120,27 @@ def test_squeeze_lifts_with_friction_and_slips_without(mu, lifted):
         assert rise < 0.2 * 0.05
 
 
+def test_contact_skin_makes_a_wall_thinner_than_the_grid_solid():
+    """A 1 mm plate on the 4 mm grid: every node is outside it, so trilinear interpolation reads > 0 even in its middle
+    plane and, at d_c = 0, a pad under it holds nothing; with a 3 mm skin the plate is solid and rests on the pad."""
+    plate = trimesh.creation.box((0.06, 0.06, 0.001))
+    bare = qt.QuasiSim(plate.vertices, plate.faces, fps=30, substeps=4)
+    skinned = qt.QuasiSim(plate.vertices, plate.faces, fps=30, substeps=4, contact_skin=0.003)
+    g = torch.linspace(-0.02, 0.02, 9, dtype=torch.float64)
+    xy = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    mid = torch.cat([xy, torch.zeros(len(xy), 1, dtype=torch.float64)], 1)
+    assert (bare.sdf_lookup(mid)[0] > 0).all()
+    assert (skinned.sdf_lookup(mid)[0] < 0).all()
+    off = mid + torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64)
+    assert torch.allclose(skinned.sdf_lookup(off)[0], bare.sdf_lookup(off)[0] - 0.003)
+    T = 16
+    pad = (mid - torch.tensor([0.0, 0.0, 0.002], dtype=torch.float64))[None].expand(T, -1, -1)
+    for sim, held in ((bare, False), (skinned, True)):
+        sim.set_S(dict(mass=0.05, inertia_diag=[2e-5, 2e-5, 4e-5], lin_damping=1e-3, ang_damping=1e-5))
+        z = sim.rollout(pad, STIFF, [0, 0, 0], [1, 0, 0, 0], cull=False, share=1000)["pos"][-1, 2]  # a hand's pad
+        assert (abs(z) < 0.005) if held else (z < -0.05)
+
+
 def test_stiffest_stage_does_not_gain_energy():
     sim = box_sim()
     pos, quat = rest_pose(sim)
