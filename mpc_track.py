@@ -485,8 +485,8 @@ class QuasiModel:
     fk: object  # quasisim_transfer.TorchFK of the hand
     point_body: torch.Tensor  # (P,) body of each hand point
     point_local: torch.Tensor  # (P, 3) in its body's frame
-    control: object = None  # callable(q_now (nq,), q_next (nq,), obj_pos (3,), obj_quat (4,)) -> ctrl (nu,); None:
-    # the joint targets themselves (hand_ctrl)
+    control: object = None  # callable(q_plan (2, nq), obj_pos (2, 3), obj_quat (2, 4)) -> ctrl (nu,) of the step
+    # between the two planned frames; None: the joint targets themselves (hand_ctrl)
     soften: float = 0.0  # randomized smoothing: contact stiffness / damping / friction sampled in [1 - s, 1 + s]
     soften_samples: int = 1
 
@@ -506,9 +506,8 @@ def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim, residual: dic
         corrected = rt.load_corrected_sim(args.residual)
         roll, row = corrected.rollout, corrected.row
 
-        def control(q_now, q_next, obj_pos, obj_quat):
-            plan = torch.stack([q_now, q_next])
-            return corrected.pd_targets(plan, obj_pos.expand(2, 3), obj_quat.expand(2, 4))[1]
+        def control(q_plan, obj_pos, obj_quat):
+            return corrected.pd_targets(q_plan, obj_pos, obj_quat)[1]
     else:
         st = rt.build_stage3(transfer, hand, demo, sim, rt.Args())
         roll, row = st.qs.rollout, st.row
@@ -521,12 +520,19 @@ def quasi_model(args: Args, transfer: dict, hand, demo: Demo, sim, residual: dic
 class GradientPlanner:
     """Seed A.3: at frame n, from the target simulator's actual hand and object state, optimise the next `grad_horizon`
     frames of the hand motion (joint-space offsets on the nominal plan) through the quasi simulator for
-    `grad_steps` gradient steps; execute the first frame's PD targets; shift the plan."""
+    `grad_steps` gradient steps; execute the first frame's PD targets; shift the plan. The PD targets come from
+    the plan alone (the previous planned frame, the next one, `object_plan`'s object there), as the nominal plan's
+    own were made, so that with no gradient step the planner is the open-loop replay: from the measured hand and
+    object instead, DexMV's synthesized grasp (lifted open-loop, 1.9 cm) never lifted the bottle even with no step
+    (17.7 cm)."""
 
-    def __init__(self, model: QuasiModel, hand, nominal_q: np.ndarray, ref: Reference, args: Args):
+    def __init__(self, model: QuasiModel, hand, nominal_q: np.ndarray, ref: Reference, args: Args,
+                 object_plan: tuple[np.ndarray, np.ndarray]):
         self.m, self.hand, self.args, self.ref = model, hand, args, ref
         self.nominal_q = torch.as_tensor(nominal_q, dtype=torch.float64)
         self.delta = torch.zeros(args.grad_horizon, self.nominal_q.shape[1], dtype=torch.float64)
+        self.q_planned = self.nominal_q[0]  # the plan's frame the hand is heading from (not the measured one)
+        self.object_plan = tuple(torch.as_tensor(np.asarray(x), dtype=torch.float64) for x in object_plan)
         self.rng = np.random.default_rng(args.seed)
         jt = qt.hand_model(hand).jnt_type
         slide = torch.as_tensor(jt == mujoco.mjtJoint.mjJNT_SLIDE)
@@ -564,7 +570,13 @@ class GradientPlanner:
             opt.step()
         with torch.no_grad():
             q_next = qt.project_qpos(self.hand, base[0] + delta[0])
-            ctrl = qt.hand_ctrl(self.hand, q_next) if m.control is None else m.control(q_now, q_next, pos, quat)
+            if m.control is None:
+                ctrl = qt.hand_ctrl(self.hand, q_next)
+            else:
+                now = [n, min(n + 1, T - 1)]
+                ctrl = m.control(torch.stack([self.q_planned, q_next]), self.object_plan[0][now],
+                                 self.object_plan[1][now])
+        self.q_planned = q_next
         self.delta = torch.cat([delta.detach()[1:], torch.zeros_like(delta[:1])])
         return np.asarray(ctrl.detach().numpy(), np.float64)
 
@@ -928,8 +940,12 @@ def main(args: Args) -> dict:
         if p == "sampling":
             planner = SamplingPlanner(sim, nominal, ref, hand, args)
         elif p == "gradient":
+            # the object motion the nominal PD targets were made along: a synthesized grasp's is the demo's
+            object_plan = ((residual["object_plan"]["pos"], residual["object_plan"]["quat"])
+                           if residual is not None and grasp["grasp"] != "synthesized"
+                           else (demo.object_pos, demo.object_quat))
             planner = GradientPlanner(quasi_model(args, transfer, hand, demo, sim, residual), hand,
-                                      q_nominal, ref, args)
+                                      q_nominal, ref, args, object_plan)
         trajs[p] = run_rollout(sim, p, nominal, planner)
         if p == "sampling" and ref.hold_from is not None:
             grasp["grasp_info"]["hold_released"] = planner.hold_released

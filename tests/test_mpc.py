@@ -158,7 +158,7 @@ def test_gradient_mpc_moves_toward_the_reference(hand, tmp_path, model):
                    w_object=0.0, w_nominal=0.0, w_smooth=0.0, mpc_points=64, soften_samples=2)
     qm = mt.quasi_model(args, transfer_dict(hand, demo, ctrl), hand, demo, sim)
     assert len(qm.point_body) == 64 and (qm.soften > 0) == (model == "base-soften")
-    planner = mt.GradientPlanner(qm, hand, ctrl, ref, args)
+    planner = mt.GradientPlanner(qm, hand, ctrl, ref, args, (demo.object_pos, demo.object_quat))
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     before = np.empty(mujoco.mj_stateSize(sim.model, spec))
     mujoco.mj_getState(sim.model, sim.data, before, spec)
@@ -233,6 +233,12 @@ def test_gradient_mpc_through_residual_stage_and_pybullet(hand, tmp_path, monkey
     # the closed loop acted: its targets differ from the residual stage's open-loop ones
     residual_ctrl = torch.load("runs/r/residual.pt", weights_only=True)["ctrl"].numpy()
     assert np.abs(frames["ctrl"] - residual_ctrl[1:]).max() > 1e-6
+    # with no gradient step it executes the plan's own targets: the open-loop replay
+    out0 = mt.main(mt.Args(transfer="transfer.pt", residual="runs/r/residual.pt", sim="pybullet", planner="gradient",
+                           run_name="g0", grad_horizon=2, grad_steps=0, mpc_points=64, video=False))
+    frames0 = np.load(tmp_path / "runs" / "g0" / "result" / "frames.npz")
+    np.testing.assert_allclose(frames0["ctrl"], residual_ctrl[1:], rtol=0, atol=1e-4)
+    assert out0["trans_err_cm"] == pytest.approx(out0["open_loop"]["trans_err_cm"])
     # a residual.pt fitted to another simulator is refused
     with pytest.raises(qt.InputError, match="pybullet"):
         mt.main(mt.Args(transfer="transfer.pt", residual="runs/r/residual.pt", sim="mujoco", run_name="x"))
