@@ -101,14 +101,18 @@ class Args:
     """object SDF grid spacing [m]"""
     contact_smoothing: float = 5e-4
     """width [m] of the softplus that switches hand contact on at d_c (gradients reach points that near)"""
-    contact_skin: float = 0.003
+    contact_skin: float = 0.0
     """the hand meets the object this far [m] outside its mesh (the SDF minus a constant, in every row; penetration
-    figures are depths below this skin). Without it a wall thinner than about one --sdf-spacing is invisible at
-    d_c = 0: trilinear interpolation between grid nodes on its two sides never goes negative (the TACO bin's ~1 mm
-    walls read >= +0.5 mm on the 4 mm grid), so Table 4's last two rows hold the bin by 5-9 points and drop it.
-    Measured, Shadow, final row, transfer seeds 0 / 1 / 2, trans cm (rot deg): skin 0 -> 3 mm: TACO 10.9 / 11.0 /
-    11.8 -> 4.3 / 5.2 / 5.3 (33 -> 34 mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (22 -> 33 mean: the bottle
-    is now carried, not left on the table); at 5 mm TACO 2.2 / 3.6 (seeds 0 / 1) but DexMV 3.3 / 2.3 / 14.7"""
+    figures are then depths below this skin). A wall thinner than about one --sdf-spacing is invisible at d_c = 0:
+    trilinear interpolation between grid nodes on its two sides never goes negative (the TACO bin's ~1 mm walls
+    read >= +0.5 mm on the 4 mm grid), so Table 4's last two rows hold the bin by 5-9 points and drop it. Measured,
+    Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: 0 -> 3 mm TACO 10.9 / 11.0 / 11.8 -> 4.3 / 5.2 / 5.3 (rot
+    33 -> 34 deg mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (rot 22 -> 33: the bottle is carried, no longer
+    left on the table); at 5 mm TACO 2.2 / 3.6 (seeds 0 / 1), DexMV 3.3 / 2.3 / 14.7. But the plan then grips a
+    3 mm fatter object, and in MuJoCo (residual + sampling MPC, seeds 0 / 1 / 2) it did worse: DexMV 0.82 / 0.87 /
+    1.22 -> 1.10 / 1.53 / 19.6 cm (seed 2 not carried), TACO 0.69 / 0.85 / 0.78 -> 1.00 / 0.63 / 1.29 cm with S1 on
+    1 of 3 seeds (was 3; seed 0's plan no longer lifted the bin: synthesized grasp, MPJPE 25 -> 61 mm): Shadow
+    mean 5.1 deg / 0.87 cm, S3 6 / 6 -> 6.8 / 4.19, S3 5 / 6. So it is off by default"""
     object_density: float = 400.0
     """kg/m^3 on the object's convex-hull volume: the initial mass of S (identified afterwards)"""
     num_points: int = 1000
