@@ -108,7 +108,7 @@ class Args:
     read >= +0.5 mm on the 4 mm grid), so Table 4's last two rows hold the bin by 5-9 points and drop it. Measured,
     Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: 0 -> 3 mm TACO 10.9 / 11.0 / 11.8 -> 4.3 / 5.2 / 5.3 (rot
     33 -> 34 deg mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (rot 22 -> 33: the bottle is carried, no longer
-    left on the table); at 5 mm TACO 2.2 / 3.6 (seeds 0 / 1), DexMV 3.3 / 2.3 / 14.7. But the plan then grips a
+    left on the table); at 5 mm TACO 2.2 / 3.6 / 2.5 (rot 18), DexMV 3.3 / 2.3 / 14.7 (rot 42). The plan then grips a
     3 mm fatter object, and in MuJoCo (residual + sampling MPC, seeds 0 / 1 / 2) it did worse: DexMV 0.82 / 0.87 /
     1.22 -> 1.10 / 1.53 / 19.6 cm (seed 2 not carried), TACO 0.69 / 0.85 / 0.78 -> 1.00 / 0.63 / 1.29 cm with S1 on
     1 of 3 seeds (was 3; seed 0's plan no longer lifted the bin: synthesized grasp, MPJPE 25 -> 61 mm): Shadow
