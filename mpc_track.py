@@ -573,9 +573,8 @@ class GradientPlanner:
             if m.control is None:
                 ctrl = qt.hand_ctrl(self.hand, q_next)
             else:
-                now = [n, min(n + 1, T - 1)]
-                ctrl = m.control(torch.stack([self.q_planned, q_next]), self.object_plan[0][now],
-                                 self.object_plan[1][now])
+                ctrl = m.control(torch.stack([self.q_planned, q_next]), self.object_plan[0][n:n + 2],
+                                 self.object_plan[1][n:n + 2])
         self.q_planned = q_next
         self.delta = torch.cat([delta.detach()[1:], torch.zeros_like(delta[:1])])
         return np.asarray(ctrl.detach().numpy(), np.float64)

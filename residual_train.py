@@ -1759,7 +1759,7 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
     qs = qt.QuasiSim(demo.object_vertices, demo.object_faces, demo.fps, substeps=int(targs.get("substeps", 2)),
                      table_z=table_top, sdf_spacing=float(targs.get("sdf_spacing", 0.004)),
                      contact_smoothing=float(targs.get("contact_smoothing", qt.Args.contact_smoothing)),
-                     contact_skin=float(targs.get("contact_skin", qt.Args.contact_skin)))
+                     contact_skin=float(targs.get("contact_skin", 0.0)))  # older files: made without one
     qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
