@@ -21,6 +21,8 @@
 #      named __tseedK for K > 0, each followed by its residual and MPC runs; the table averages a clip over transfer
 #      and MPC seeds alike: whether the stiffest curriculum simulators keep DexMV's bottle changed with the transfer
 #      seed in 1 of 3 seeds),
+#      TRANSFER_ARGS (extra quasisim_transfer.py options for every transfer, e.g. "--lr 5e-4 --lr-actuation 5e-3";
+#      give such a sweep its own PREFIX: a transfer.pt already there is reused),
 #      PREFIX (run-name prefix, default bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,6 +34,7 @@ MUJOCO_PLANNERS="${MUJOCO_PLANNERS:-sampling gradient}"
 PYBULLET_PLANNERS="${PYBULLET_PLANNERS:-gradient}"
 MPC_SEEDS=(${MPC_SEEDS:-0})
 TRANSFER_SEEDS=(${TRANSFER_SEEDS:-0})
+TRANSFER_ARGS=(${TRANSFER_ARGS:-})
 DATA=../shared/data
 # name|demo spec|frames window (60 frames: DexMV's lift of the mustard bottle, TACO's lift-off of the tool)
 REAL=("dexmv_mustard|$DATA/dexmv_relocate_mustard|50:110" "taco_017|$DATA/taco/20231104_017.pkl|20:80")
@@ -58,7 +61,7 @@ run_job() {
     [[ "$tseed" != 0 ]] && base+="__tseed${tseed}"
     [[ -f "runs/${base}__transfer/transfer.pt" ]] ||
       python quasisim_transfer.py --demo "$spec" "${fr[@]}" --hand "$hand" --seed "$tseed" \
-        --run-name "${base}__transfer"
+        --run-name "${base}__transfer" "${TRANSFER_ARGS[@]}"
     for sim in "${SIMS[@]}"; do
       python residual_train.py --transfer "runs/${base}__transfer/transfer.pt" --sim "$sim" \
         --run-name "${base}__${sim}__residual"
