@@ -139,8 +139,8 @@ class Args:
     cm, 2e-3 -> 5e-4: human point set DexMV 50:110 10.1 / 1.59 -> 6.5 / 0.67, TACO 20:80 11.6 / 1.89 -> 3.5 / 0.26;
     robot point set 6.9 / 1.03 -> 3.7 / 0.28, 5.9 / 1.29 -> 2.6 / 0.24 (transfer seed 0); but the final row is no
     better (transfer seeds 0 / 1 / 2, trans cm: DexMV 2.2 / 19.4 / 17.1, TACO ~11 either way) and in MuJoCo (residual
-    + sampling MPC) DexMV's bottle was carried on 2 of 3 seeds (1.06 / 19.6 / 0.71 cm) against 2 of 2 at 2e-3 (0.82
-    / 0.87); TACO 0.81 / 0.62 / 0.64 cm, S1 on 3 of 3 as at 2e-3. So 2e-3 stays the default"""
+    + sampling MPC) DexMV's bottle was carried on 2 of 3 seeds (1.06 / 19.6 / 0.71 cm) against 3 of 3 at 2e-3 (0.82
+    / 0.87 / 1.22); TACO 0.81 / 0.62 / 0.64 cm, S1 on 3 of 3 as at 2e-3 (seed 0: 0.69). So 2e-3 stays the default"""
     lr_actuation: float = 2e-2
     """Adam learning rate of the per-point actuation of the point-set stages (offset = alpha * a, m)"""
     lr_s: float = 2e-2
