@@ -105,7 +105,8 @@ class Args:
     """the hand meets the object this far [m] outside its mesh (the SDF minus a constant, in every row; penetration
     figures are then depths below this skin). A wall thinner than about one --sdf-spacing is invisible at d_c = 0:
     trilinear interpolation between grid nodes on its two sides never goes negative (the TACO bin's ~1 mm walls
-    read >= +0.5 mm on the 4 mm grid), so Table 4's last two rows hold the bin by 5-9 points and drop it. Measured,
+    read >= +0.5 mm on the 4 mm grid), and Table 4's last two rows hold the bin by 5-9 points and drop it (not only
+    for that: a lookup that makes such walls solid raised the touching points to 16 and still dropped it). Measured,
     Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: 0 -> 3 mm TACO 10.9 / 11.0 / 11.8 -> 4.3 / 5.2 / 5.3 (rot
     33 -> 34 deg mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (rot 22 -> 33: the bottle is carried, no longer
     left on the table); at 5 mm TACO 2.2 / 3.6 / 2.5 (rot 18), DexMV 3.3 / 2.3 / 14.7 (rot 42). The plan then grips a
