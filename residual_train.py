@@ -162,7 +162,11 @@ class Args:
     """world-model training rollout length in frames (seed 19)"""
     fit_steps: int = 300
     """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with
-    it (module notes: TACO Shadow rotation 12 % at 100 steps, 45 % at 300, fps regions)"""
+    it (module notes: TACO Shadow rotation 12 % at 100 steps, 45 % at 300, fps regions), but not beyond 300 at the
+    knn default: the 8 real-clip rows (DexMV 50:110 / TACO 20:80 x Shadow / EyeSight x MuJoCo / PyBullet, transfer
+    seed 0), rot / trans cut, 300 -> 500: Shadow DexMV 62 / 36, 63 / 49 -> 68 / 34, 55 / 30 %, TACO 34 / 38, 27 / 30
+    -> 33 / 42, 23 / 22 %; EyeSight DexMV -4 / -25, 6 / 26 -> -13 / -17, 0 / 16 %, TACO 27 / 44, 30 / 48 -> 26 / 46,
+    39 / 51 % (both cuts >= 30 % in 3 vs 4 of 8 rows, within the figure's noise)"""
     reset_every: int = 3
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
     many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
