@@ -86,10 +86,10 @@ class Args:
     11.3 -> 9.9 / 11.8 / 7.2; but identification then lowers the mass further (DexMV 0.086 -> 0.027 kg), MuJoCo is
     unchanged (sampling MPC seed 0: TACO 3.01 deg / 1.04 cm -> 2.76 / 0.93, DexMV not lifted either way) and the
     transfer takes ~20 % longer (mean 259 vs 215 s, shared machine), so it is off by default. Together with --lr 5e-4
-    --lr-actuation 5e-3 --contact-skin 0.003 --no-identify-mass (transfer seed 0, final row, rot deg / trans cm):
-    DexMV 80.1 / 12.4 -> 32.0 / 1.53 (held to frame 53 of 60), TACO 45.0 / 9.55 -> 56.3 / 6.96; adding --ctrl-iters 100
-    --patience 25, TACO 45.8 / 6.16 (rows 3-7 5.2 / 0.39, but the simulators from d_c 5 mm on stop after ~30
-    iterations without progress), 436 s"""
+    --lr-actuation 5e-3 --contact-skin 0.003 --no-identify-mass, 0 -> 1.5 (transfer seed 0, final row, rot deg /
+    trans cm): DexMV 80.1 / 12.4 -> 32.0 / 1.53 (held to frame 53 of 60), TACO 45.0 / 9.55 -> 56.3 / 6.96; adding
+    --ctrl-iters 100 --patience 25, TACO 45.8 / 6.16 (rows 3-7 5.2 / 0.39, but the simulators from d_c 5 mm on stop
+    after ~30 iterations without progress), 436 s"""
     substeps: int = 4
     """simulator substeps per demo frame. Linearly implicit, so 1 is already stable, but not accurate: TACO Shadow
     20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
