@@ -160,9 +160,10 @@ class Args:
     """weight of the hand tracking term (seed eq. 3: keypoints [m]; point correspondences in stage 2). At 1 the rows
     trade the hand for the object: Shadow MPJPE after kinematic retargeting 3.4 mm, final row 24-27 mm (DexMV 50:110
     frame 0: 63 mm). Measured at 5 (transfer seeds 0 / 1, Shadow, residual + sampling MPC in MuJoCo, rot deg / trans
-    cm / MPJPE mm): quasi-sim final-row MPJPE TACO 20:80 24.1 -> 13.4 mm (seed 0; 20: 10.5), TACO in MuJoCo 2.18 /
-    0.69 / 24.8 -> 1.88 / 0.66 / 23.0 and 2.28 / 0.77 / 23.8 (S1 both), but DexMV's bottle is lost on both seeds
-    (0.82 / 0.87 cm -> 18.2 / 19.5 cm: no synthesized grasp from the person-like plan lifts it), so 1 stays"""
+    cm / MPJPE mm): quasi-sim final-row MPJPE TACO 20:80 24.1 -> 13.4 mm (seed 0; 20: 10.5), TACO in MuJoCo seed 0
+    2.18 / 0.69 / 24.8 -> 1.88 / 0.66 / 23.0, seed 1 0.85 cm -> 2.28 / 0.77 / 23.8 (S1 all), but DexMV's bottle is
+    lost on both seeds (0.82 / 0.87 cm -> 18.2 / 19.5 cm: no synthesized grasp from the person-like plan lifts it),
+    so 1 stays"""
     w_smooth: float = 0.1
     """weight of the controls' second differences (per frame^2, m / rad)"""
     w_limit: float = 10.0
