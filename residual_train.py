@@ -153,7 +153,10 @@ class Args:
     """outer iterations: sample the target simulator -> fit residual physics + control transformation -> optimise
     controls"""
     rollouts_per_iter: int = 6
-    """target-simulator rollouts added to the buffer per iteration (the current controls, then noisy copies)"""
+    """target-simulator rollouts added to the buffer per iteration (the current controls, then noisy copies). At 12
+    (2x the data, same fit steps) the 8 real-clip rows (as --fit-steps's) cut rot / trans, 6 -> 12: Shadow DexMV
+    62 / 36, 63 / 49 -> 44 / 26, 59 / 46 %, TACO 34 / 38, 27 / 30 -> 28 / 38, 28 / 31 %; EyeSight DexMV -4 / -25,
+    6 / 26 -> 15 / 3, 10 / 13 %, TACO 27 / 44, 30 / 48 -> 18 / 34, 29 / 38 % (both >= 30 % in 1 vs 3 of 8 rows)"""
     explore_std: float = 0.5
     """exploration noise on the PD targets, in units of 1 cm (slides) / 0.05 rad (hinges), smoothed over 3 frames"""
     buffer_size: int = 1024
@@ -961,7 +964,10 @@ def export_scene(spec: mujoco.MjSpec, out_dir: str) -> str:
 GRASP_TIP_RADIUS = 0.010  # m: a robot fingertip's radius, roughly (Shadow, EyeSight)
 GRASP_LIFT = 0.01  # m: the demo object has been lifted once it is this far above its start
 GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their grasp points before closing
-GRASP_HOVER = 0.08  # m: the hand first rises this far above its approach pose, clear of the object's top
+# m: the hand first rises this far above its approach pose, clear of the object's top. Lower keeps it nearer the
+# person's approach, but at 0.04 none of DexMV 50:110's 64 Shadow candidates raised the bottle by mpc_track's
+# --grasp-lifted share of the demo's rise (highest 1.4 cm; at 0.08: 9 of 64, up to 31.5 cm)
+GRASP_HOVER = 0.08
 GRASP_FRAMES = 11  # frames the plan needs before the lift: rise 3, move over the object >= 1, descend 4, close 3
 
 
