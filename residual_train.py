@@ -216,7 +216,9 @@ class Args:
     """held-out target rollouts (fresh noise) for the world-model accuracy figures (one rollout's mean is made by a
     handful of its lift windows). With 3 the figure is a noisy judge: DexMV Shadow, session 17's transfer.pt files,
     trans / rot cut at 3 -> 8 rollouts (same fit): tseed 0 +46 / +66 % -> +36 / +62 %, tseed 2 0 / -5 % -> +11 /
-    +4 %; DexMV EyeSight +22 / +31 % -> -25 / -4 % (3 rollouts even got the sign wrong); 8 costs ~4 s more"""
+    +4 %; DexMV EyeSight +22 / +31 % -> -25 / -4 % (3 rollouts even got the sign wrong); 8 costs ~4 s more. Even so
+    one row's cut moves by 10-20 points between --seed 0, 1, 2 (8 real-clip rows, transfer seed 0: both cuts >= 30 %
+    in 3, 4 and 3 of 8 rows; DexMV EyeSight MuJoCo rotation -4 / +15 / -57 %): compare settings over seeds"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
