@@ -132,7 +132,9 @@ class Args:
     directly and once reached through the object first and then out of it, and each closed once from an open pose
     it is reached from and once by the fingers alone (the open pose is the grasp with its fingers opened: DexMV
     Shadow tseed 1 lifts the bottle only so). Every combination is planned and replayed open-loop in a copy of the
-    target MuJoCo; the one whose object follows the demo best (the MPC's tracking cost) is tracked"""
+    target MuJoCo; the one whose object follows the demo best (the MPC's tracking cost) is tracked. On DexMV Shadow
+    (b23's transfer) the 9 of 64 that lift the bottle replay at 45-49 mm MPJPE (the chosen one 48): which of them is
+    taken cannot bring the grasp near the person's"""
     grasp_carry_sigma: float = 2.0
     """a synthesized grasp carries the object along the demo's motion low-passed with a Gaussian of this many frames
     (0 = as recorded): DexMV's video-estimated bottle jitters 5-10 mm and up to 8 deg per frame, and a hand that

@@ -102,7 +102,9 @@ class Args:
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
     sdf_spacing: float = 0.004
-    """object SDF grid spacing [m]"""
+    """object SDF grid spacing [m]. 0.002 does not make the TACO bin's ~1 mm walls solid enough for the last rows
+    (Shadow, transfer seed 0, final row 31.4 deg / 10.85 cm -> 32.6 / 11.37, 7 points in contact in row 9; rows 7-8
+    lose the bin earlier) and builds the SDF in 164 s instead of 11-30"""
     contact_smoothing: float = 5e-4
     """width [m] of the softplus that switches hand contact on at d_c (gradients reach points that near)"""
     contact_skin: float = 0.0
@@ -150,6 +152,18 @@ class Args:
     """Adam learning rate of the per-point actuation of the point-set stages (offset = alpha * a, m)"""
     lr_s: float = 2e-2
     """Adam learning rate of log S during identification"""
+    horizon_step: int = 0
+    """growing horizon for the curriculum rows' control optimisation: where a row's starting controls lose the object
+    from frame L on (lost_frame), the object term first covers frames [0, L + this many), then [0, L' + this many)
+    with L' the loss frame reached, and so on to the whole clip, each part up to --ctrl-iters iterations; 0 = the
+    whole clip at once. Why: frames after the loss dominate the object term but give no gradient (nothing touches
+    the object there), and early stopping sees no progress. A row whose start keeps the object is optimised as
+    without it. Measured at 10 (Shadow, final row, rot deg / trans cm, 0 -> 10): DexMV 50:110 transfer seeds 0 / 1
+    42.3 / 4.32 -> 37.3 / 2.39 (row 9 grips the bottle with 34.5 N instead of 4.8), 15.4 / 18.96 -> 14.0 / 18.87
+    (dropped either way; rows 5-8 1.5-4.8 cm instead of 9.3-18.6), TACO 20:80 31.4 / 10.85 -> 31.8 / 11.22, for 2-2.5x
+    the time; with --max-stiffening's combination (--lr 5e-4 --lr-actuation 5e-3 --contact-skin 0.003
+    --no-identify-mass --max-stiffening 1.5) DexMV seeds 0 / 1 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 / 2.71,
+    TACO 52.0 / 7.11 (session 22 without: 56.3 / 6.96). Mixed, so it is off"""
     patience: int = 10
     """early stopping: iterations without a relative improvement of `tol` end an optimisation"""
     tol: float = 1e-3
@@ -3029,6 +3043,13 @@ TRANSFER_VERSION = 1
 LOST_CM = 2.0  # a stage's simulated object that stays this far [cm] from its reference is lost (metric lost_frame)
 
 
+def lost_frame(trans_err_cm: np.ndarray) -> int:
+    """The frame from which on an object trajectory's error (T,) [cm] stays above LOST_CM (T: never lost)."""
+    near = np.flatnonzero(np.asarray(trans_err_cm) <= LOST_CM)
+    T = len(trans_err_cm)
+    return T if len(near) and near[-1] == T - 1 else (int(near[-1]) + 1 if len(near) else 0)
+
+
 def point_trajectory(fk: TorchFK, body: torch.Tensor, local: torch.Tensor, q: torch.Tensor,
                      actuation: torch.Tensor | None = None, alpha: float = 0.0) -> torch.Tensor:
     """World hand points (T, P, 3) for joints q (T, nq): attached to their bodies (FK) plus, in the relaxed point set,
@@ -3133,6 +3154,8 @@ class TransferProblem:
         if demo.num_frames < 3:
             raise InputError(f"--demo {args.demo}: needs at least 3 frames, the window has {demo.num_frames}")
         self.args, self.demo, self.T = args, demo, demo.num_frames
+        if args.horizon_step < 0:
+            raise InputError(f"--horizon-step: must be >= 0 (0 = off), got {args.horizon_step}")
         if args.max_stiffening != 0 and not args.max_stiffening > 1:
             raise InputError(f"--max-stiffening: must be > 1 (or 0 = off), got {args.max_stiffening}")
         self.rows, self.row_names = refine_curriculum(curriculum_rows(args.curriculum, args.curriculum_table),
@@ -3155,15 +3178,17 @@ class TransferProblem:
         return self.sim.rollout(pts, row, self.ref_pos[0], self.ref_quat[0], self.vel0, self.angvel0)
 
     def losses(self, hand: Hand, fk: TorchFK, body, local, q_raw, act, row: dict, target: str, corr=None,
-               human_pts=None) -> tuple[torch.Tensor, dict, dict]:
+               human_pts=None, horizon: int | None = None) -> tuple[torch.Tensor, dict, dict]:
         """Seed eq. 1 (w_obj eq. 2 + w_hand eq. 3) plus smoothness, joint limits, penetration and point offsets.
         target: 'keypoints' (eq. 3 on the hand's keypoint sites; all 21 for the human hand) or 'points' (stage 2:
-        mean distance of each human point to its corresponding robot point)."""
+        mean distance of each human point to its corresponding robot point). horizon: eq. 2 over the first this
+        many frames only (--horizon-step)."""
         a = self.args
         q = project_qpos(hand, q_raw)
         pts = point_trajectory(fk, body, local, q, act, row["alpha"])
         out = self.simulate(pts, row)
-        terms = dict(obj=object_loss(out["pos"], out["quat"], self.ref_pos, self.ref_quat))
+        h = horizon or self.T
+        terms = dict(obj=object_loss(out["pos"][:h], out["quat"][:h], self.ref_pos[:h], self.ref_quat[:h]))
         if target == "points":
             terms["hand"] = (pts[:, corr] - human_pts).norm(dim=-1).mean()
         else:
@@ -3200,11 +3225,26 @@ class TransferProblem:
         q_start = q.detach().clone()
         knots = torch.zeros(basis.shape[1], q.shape[1], dtype=q.dtype, requires_grad=True)
 
-        def closure():
-            loss, terms, _ = self.losses(hand, fk, body, local, q_start + basis @ knots, None, row, "keypoints")
-            return loss, terms
-        opt_log = optimise([dict(params=[knots], lr=a.lr)], closure, a.ctrl_iters, a.patience, a.tol,
-                           f"{label} controls", writer, f"{tag}_ctrl")
+        def lost_from() -> int:
+            with torch.no_grad():
+                _, _, res = self.losses(hand, fk, body, local, q_start + basis @ knots, None, row, "keypoints")
+            return lost_frame(100 * (res["out"]["pos"] - self.ref_pos).norm(dim=-1).numpy())
+
+        horizon = self.T if a.horizon_step <= 0 else min(self.T, lost_from() + a.horizon_step)
+        parts = []
+        while True:
+            def closure(h=horizon):
+                loss, terms, _ = self.losses(hand, fk, body, local, q_start + basis @ knots, None, row, "keypoints",
+                                             horizon=h)
+                return loss, terms
+            short = horizon < self.T
+            parts.append(dict(optimise([dict(params=[knots], lr=a.lr)], closure, a.ctrl_iters, a.patience, a.tol,
+                                       f"{label} controls" + (f" (frames < {horizon})" if short else ""), writer,
+                                       f"{tag}_ctrl" + (f"_h{horizon}" if short else "")), horizon=horizon))
+            if not short:
+                break
+            horizon = min(self.T, max(horizon, lost_from()) + a.horizon_step)
+        opt_log = dict(parts[-1], parts=parts[:-1]) if len(parts) > 1 else parts[0]
         with torch.no_grad():
             q.copy_(q_start + basis @ knots)
             _, _, res = self.losses(hand, fk, body, local, q, None, row, "keypoints")
@@ -3234,9 +3274,8 @@ class TransferProblem:
         pen = depth.detach().amax(1).numpy() * 1000.0 if depth.shape[1] else np.zeros(self.T)
         m = compute_metrics(self.demo, out["pos"].detach().numpy(), out["quat"].detach().numpy(), kp,
                             hand.human_keypoint_index, pts.detach().numpy(), pen)
-        near = np.nonzero(m.pop("per_frame")["trans_err_cm"] <= LOST_CM)[0]
-        lost = self.T if len(near) and near[-1] == self.T - 1 else (int(near[-1]) + 1 if len(near) else 0)
-        return dict(m, lost_frame=lost, contact_points=float((d < row["d_c"]).sum(1).double().mean()),
+        return dict(m, lost_frame=lost_frame(m.pop("per_frame")["trans_err_cm"]),
+                    contact_points=float((d < row["d_c"]).sum(1).double().mean()),
                     grip_n=float(grip.sum(1).median()), weight_n=weight)
 
 

@@ -449,6 +449,32 @@ def test_stage_metrics_tell_when_and_why_the_object_is_lost():
     assert m["weight_n"] == pytest.approx(prob.sim.S()["mass"].item() * 9.81)
 
 
+def test_growing_horizon_tracks_the_object_up_to_where_it_is_lost_then_further():
+    """--horizon-step: a row whose start loses the object optimises eq. 2 over the frames up to the loss + the step
+    first, then further, in parts that end with the whole clip; the object term of a horizon covers its frames only."""
+    demo = qt.synthetic_demo("lift", "box")
+    args = qt.Args(demo="synthetic:lift:box", horizon_step=5, s_iters=0, ctrl_iters=2, num_points=100)
+    prob = qt.TransferProblem(args, demo)
+    hand = qt.load_hand("shadow")
+    fk = qt.TorchFK(hand)
+    body, local = qt.sample_surface_points(hand, args.num_points)
+    T = demo.num_frames
+    q = torch.zeros(T, len(hand.joint_names), dtype=torch.float64)  # the hand far away: the box is never lifted
+    row = prob.rows[-1]
+    with torch.no_grad():
+        _, terms, res = prob.losses(hand, fk, body, local, q, None, row, "keypoints", horizon=7)
+    assert terms["obj"] == pytest.approx(float(qt.object_loss(res["out"]["pos"][:7], res["out"]["quat"][:7],
+                                                              prob.ref_pos[:7], prob.ref_quat[:7])))
+    lost = qt.lost_frame(100 * (res["out"]["pos"] - prob.ref_pos).norm(dim=-1).numpy())
+    assert 0 < lost < T - args.horizon_step
+    entry = prob.curriculum_row(hand, fk, body, local, q, row, "horizon")
+    horizons = [p["horizon"] for p in entry["opt"]["parts"]] + [entry["opt"]["horizon"]]
+    assert horizons[0] == lost + args.horizon_step and horizons[-1] == T
+    assert all(b > a for a, b in zip(horizons, horizons[1:], strict=False))
+    with pytest.raises(qt.InputError, match="--horizon-step"):
+        qt.TransferProblem(qt.Args(demo="synthetic:lift:box", horizon_step=-1), demo)
+
+
 @pytest.mark.parametrize("identify_mass", [True, False])
 def test_identification_moves_the_mass_only_when_asked(identify_mass):
     """--no-identify-mass: a curriculum simulator's identification fits the damping and leaves mass and inertia at
