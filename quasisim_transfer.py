@@ -162,8 +162,9 @@ class Args:
     42.3 / 4.32 -> 37.3 / 2.39 (row 9 grips the bottle with 34.5 N instead of 4.8), 15.4 / 18.96 -> 14.0 / 18.87
     (dropped either way; rows 5-8 1.5-4.8 cm instead of 9.3-18.6), TACO 20:80 31.4 / 10.85 -> 31.8 / 11.22, for 2-2.5x
     the time; with --max-stiffening's combination (--lr 5e-4 --lr-actuation 5e-3 --contact-skin 0.003
-    --no-identify-mass --max-stiffening 1.5) DexMV seeds 0 / 1 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 / 2.71,
-    TACO 52.0 / 7.11 (session 22 without: 56.3 / 6.96). Mixed, so it is off"""
+    --no-identify-mass --max-stiffening 1.5) DexMV seeds 0 / 1 / 2 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 /
+    2.71, 37.9 / 1.57 -> 9.9 / 1.03 (held to the last frame; mean 29.7 / 1.65 -> 16.9 / 1.80), TACO 52.0 / 7.11
+    (session 22 without: 56.3 / 6.96). Mixed, so it is off"""
     patience: int = 10
     """early stopping: iterations without a relative improvement of `tol` end an optimisation"""
     tol: float = 1e-3
