@@ -3245,7 +3245,7 @@ class TransferProblem:
             if not short:
                 break
             horizon = min(self.T, max(horizon, lost_from()) + a.horizon_step)
-        opt_log = dict(parts[-1], parts=parts[:-1]) if len(parts) > 1 else parts[0]
+        opt_log = dict(parts[-1], parts=parts[:-1])
         with torch.no_grad():
             q.copy_(q_start + basis @ knots)
             _, _, res = self.losses(hand, fk, body, local, q, None, row, "keypoints")
