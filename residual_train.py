@@ -212,13 +212,15 @@ class Args:
     target's at it, so a kinematic plan barely touches there). See the module notes for the measurement"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
-    eval_rollouts: int = 8
-    """held-out target rollouts (fresh noise) for the world-model accuracy figures (one rollout's mean is made by a
-    handful of its lift windows). With 3 the figure is a noisy judge: DexMV Shadow, session 17's transfer.pt files,
-    trans / rot cut at 3 -> 8 rollouts (same fit): tseed 0 +46 / +66 % -> +36 / +62 %, tseed 2 0 / -5 % -> +11 /
-    +4 %; DexMV EyeSight +22 / +31 % -> -25 / -4 % (3 rollouts even got the sign wrong); 8 costs ~4 s more. Even so
-    one row's cut moves by 10-20 points between --seed 0, 1, 2 (8 real-clip rows, transfer seed 0: both cuts >= 30 %
-    in 3, 4 and 3 of 8 rows; DexMV EyeSight MuJoCo rotation -4 / +15 / -57 %): compare settings over seeds"""
+    eval_rollouts: int = 24
+    """held-out target rollouts (fresh noise) for the world-model accuracy figures, 10-frame windows every 5 frames
+    of each. The draw alone moves the cut: one row's fitted networks (transfer seed 0, residual seed 0) judged on 4
+    more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo 27 / 35, 18 / 29, 20 / 31, 25 / 37 (the default
+    draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17, 9 / -7, 5 / 4, -6 / -18; at 24: 25 / 33, 23 /
+    33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. 24 costs ~1 s per rollout more than 8 (x2, with the
+    refined set). Even so one row's cut moves by 10-20 points between --seed 0, 1, 2 (the fit's own spread; 8
+    real-clip rows, transfer seed 0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows): compare settings
+    over seeds"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
@@ -1816,8 +1818,10 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
         pos, quat. All windows as one batch; one by one where one diverges (those are left out)."""
         try:
             models = {}
-            for name, S, corrected in (("S0", S0, False), ("analytic", S_fit, False), ("residual", S_fit, True)):
-                if S is not None:
+            for name, S, corrected in (("analytic", S_fit, False), ("residual", S_fit, True), ("S0", S0, False)):
+                if name == "S0" and S is not None and all(torch.equal(S[k], S_fit[k]) for k in S_fit):
+                    models[name] = models["analytic"]  # not identified (--lr-S 0): the same rollout
+                elif S is not None:
                     st.qs.set_S(S)
                     _, trans, rot, out = world_model_loss(st, windows, length, use_residual=corrected)
                     models[name] = (trans, rot, out["pos"], out["quat"])
