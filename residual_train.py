@@ -213,14 +213,20 @@ class Args:
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
     eval_rollouts: int = 24
-    """held-out target rollouts (fresh noise) for the world-model accuracy figures, 10-frame windows every 5 frames
-    of each. The draw alone moves the cut: one row's fitted networks (transfer seed 0, residual seed 0) judged on 4
-    more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo 27 / 35, 18 / 29, 20 / 31, 25 / 37 (the default
-    draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17, 9 / -7, 5 / 4, -6 / -18; at 24: 25 / 33, 23 /
-    33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. 24 costs ~1 s per rollout more than 8 (x2, with the
-    refined set). Even so one row's cut moves by 10-20 points between --seed 0, 1, 2 (the fit's own spread; 8
-    real-clip rows, transfer seed 0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows): compare settings
-    over seeds"""
+    """held-out target rollouts (fresh noise around the controls the last iteration sampled) for the world-model
+    accuracy figures (the JSON's world_model), 10-frame windows every 5 frames of each; the cut figures quoted
+    elsewhere in this file were measured at 8 unless said. The draw alone moves the cut: one row's fitted networks
+    (transfer seed 0, residual seed 0) judged on 4 more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo
+    27 / 35, 18 / 29, 20 / 31, 25 / 37 (the default draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17,
+    9 / -7, 5 / 4, -6 / -18; at 24: 25 / 33, 23 / 33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. At 24 (and
+    the refined set too) the part of a DexMV Shadow run outside stage 3 took 68 s instead of 41 in MuJoCo, 126
+    instead of 44 in PyBullet (beside another job; --refined-rollouts). Even so
+    one row's cut moves by 10-20 points between --seed 0, 1, 2 (the fit's own spread; 8 real-clip rows, transfer seed
+    0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows): compare settings over seeds"""
+    refined_rollouts: int = 8
+    """held-out target rollouts around the refined controls (the JSON's world_model_refined: states the buffer
+    never saw, where the control optimisation may exploit the model's errors); a side figure, kept at 8 because
+    PyBullet collects its rollouts one by one (see --eval-rollouts for the cost)"""
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
@@ -2089,7 +2095,7 @@ def main(args: Args) -> dict:
     held = collect(sim, exploration(res["sampled_ctrl"], args.eval_rollouts + 1, args.explore_std, scale, rng)[1:],
                    args.threads)
     wm = evaluate_world_model(st, list(held), args.eval_length, S0=S0)
-    held = collect(sim, exploration(res["ctrl"], args.eval_rollouts, args.explore_std, scale, rng), args.threads)
+    held = collect(sim, exploration(res["ctrl"], args.refined_rollouts, args.explore_std, scale, rng), args.threads)
     wm_refined = evaluate_world_model(st, list(held), args.eval_length, S0=S0)
     plot_fig7(wm, os.path.join(out_dir, "fig7_residual_share.png"))
     for k, v in after.items():
