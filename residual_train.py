@@ -219,10 +219,11 @@ class Args:
     (transfer seed 0, residual seed 0) judged on 4 more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo
     27 / 35, 18 / 29, 20 / 31, 25 / 37 (the default draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17,
     9 / -7, 5 / 4, -6 / -18; at 24: 25 / 33, 23 / 33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. At 24 (and
-    the refined set too) the part of a DexMV Shadow run outside stage 3 took 68 s instead of 41 in MuJoCo, 126
-    instead of 44 in PyBullet (beside another job; --refined-rollouts). Even so
-    one row's cut moves by 10-20 points between --seed 0, 1, 2 (the fit's own spread; 8 real-clip rows, transfer seed
-    0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows): compare settings over seeds"""
+    the refined set too) the part of a DexMV Shadow run outside stage 3 took 68 s in MuJoCo and 126 s in PyBullet,
+    against 41 and 44 at 8 in an earlier session (beside another job both times, but on a day the machine ran stage 3
+    itself ~1.6x slower; --refined-rollouts). Even so one row's cut moves by 10-20 points between --seed 0, 1, 2 (the
+    fit's own spread; 8 real-clip rows, transfer seed 0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows):
+    compare settings over seeds"""
     refined_rollouts: int = 8
     """held-out target rollouts around the refined controls (the JSON's world_model_refined: states the buffer
     never saw, where the control optimisation may exploit the model's errors); a side figure, kept at 8 because
