@@ -1824,14 +1824,14 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
         """Per window (states, t0), per model: translation error cm, rotation error deg (length + 1,), predicted
         pos, quat. All windows as one batch; one by one where one diverges (those are left out)."""
         try:
-            models = {}
-            for name, S, corrected in (("analytic", S_fit, False), ("residual", S_fit, True), ("S0", S0, False)):
-                if name == "S0" and S is not None and all(torch.equal(S[k], S_fit[k]) for k in S_fit):
-                    models[name] = models["analytic"]  # not identified (--lr-S 0): the same rollout
-                elif S is not None:
-                    st.qs.set_S(S)
-                    _, trans, rot, out = world_model_loss(st, windows, length, use_residual=corrected)
-                    models[name] = (trans, rot, out["pos"], out["quat"])
+            def run(S, corrected):
+                st.qs.set_S(S)
+                _, trans, rot, out = world_model_loss(st, windows, length, use_residual=corrected)
+                return trans, rot, out["pos"], out["quat"]
+            models = dict(analytic=run(S_fit, False), residual=run(S_fit, True))
+            if S0 is not None:  # unchanged S (not identified, --lr-S 0) is the analytic rollout itself
+                same = all(torch.equal(S0[k], S_fit[k]) for k in S_fit)
+                models["S0"] = models["analytic"] if same else run(S0, False)
             return [{name: tuple(a[j] for a in m) for name, m in models.items()} for j in range(len(windows))]
         except FloatingPointError:
             return [] if len(windows) == 1 else [p for w in windows for p in predict([w])]
@@ -2060,6 +2060,9 @@ def main(args: Args) -> dict:
                             f"(got {args.reset_every}), --iterations >= 1 (got {args.iterations})")
     if not args.grip >= 0:
         raise qt.InputError(f"--grip must be >= 0 (times the object's weight), got {args.grip}")
+    if args.eval_rollouts < 1 or args.refined_rollouts < 1:
+        raise qt.InputError(f"--eval-rollouts and --refined-rollouts must be >= 1 (the held-out figures need "
+                            f"rollouts), got {args.eval_rollouts} and {args.refined_rollouts}")
     transfer = load_transfer(args.transfer)
     demo = demo_of(transfer, args.transfer)
     if not demo.has_object:

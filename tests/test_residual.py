@@ -489,7 +489,8 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
     torch.testing.assert_close(ctrl, ck["ctrl"])
 
 
-@pytest.mark.parametrize("bad", [dict(grad_norm="adam"), dict(reset_every=-1), dict(iterations=0)])
+@pytest.mark.parametrize("bad", [dict(grad_norm="adam"), dict(reset_every=-1), dict(iterations=0),
+                                 dict(eval_rollouts=0), dict(refined_rollouts=0)])
 def test_bad_loop_args_are_input_errors(tmp_path, monkeypatch, bad):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(rt.qt.InputError, match=next(iter(bad)).replace("_", "-")):
