@@ -71,29 +71,32 @@ class Args:
     """look-ahead q of the sampling planner, in frames (see iterations for how it was chosen)"""
     w_object: float = 1.0
     """weight of the object pose error ((trans / 2 cm)^2 + (rot / 10 deg)^2) per look-ahead frame"""
+    # Measured (sampling, b16's transfers, rot deg / trans cm / MPJPE mm), 0.02 -> 0.3: TACO Shadow seeds 0-2 mean 4.17
+    # / 1.18 / 33.8 -> 4.22 / 1.21 / 29.6; DexMV Shadow seed 0 12.9 / 19.5 / 29.4 -> 8.35 / 19.6 / 22.4; TACO EyeSight
+    # 5.13 / 1.23 / 31.9 -> 6.09 / 1.49 / 29.9 (seed 0 loses S3 there); TACO Shadow seed 0 at 0.1: 4.56 / 1.30 / 32.7,
+    # at 1.0: 4.35 / 1.30 / 26.2 (loses S2).
     w_keypoint: float = 0.3
-    """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame. Measured (sampling,
-    b16's transfers, rot deg / trans cm / MPJPE mm), 0.02 -> 0.3: TACO Shadow seeds 0-2 mean 4.17 / 1.18 / 33.8 ->
-    4.22 / 1.21 / 29.6; DexMV Shadow seed 0 12.9 / 19.5 / 29.4 -> 8.35 / 19.6 / 22.4; TACO EyeSight 5.13 / 1.23 /
-    31.9 -> 6.09 / 1.49 / 29.9 (seed 0 loses S3 there); TACO Shadow seed 0 at 0.1: 4.56 / 1.30 / 32.7, at 1.0:
-    4.35 / 1.30 / 26.2 (loses S2): the hand stays nearer the person's without costing the object"""
+    """weight of the hand keypoint error ((mean keypoint distance / 3 cm)^2) per look-ahead frame: keeps the hand nearer
+    the person's without costing the object"""
     w_smooth: float = 0.01
     """weight of control smoothness (squared change between frames, in units of the sampling noise)"""
     w_nominal: float = 0.001
     """weight of the deviation from the nominal controls (in units of the sampling noise), keeps MPC near the plan"""
+    # Measured (sampling, Shadow), rot deg / trans cm / MPJPE mm at 0 -> 1: TACO 20:80 33.1 / 12.1 / 22 -> 25.8 / 9.5 /
+    # 47; DexMV 50:110 11.4 / 19.6 / 20 -> 18.1 / 19.1 / 67 (w_keypoint 0.1); synthetic lift box 5.4 / 0.85 / 16 -> 5.0
+    # / 0.69 / 14.
     w_contact: float = 0.0
     """weight of the contact term: in frames where a human fingertip touches the object (within contact_dist of its
-    surface in the demo), the matching robot fingertip's distance to the object surface ((distance / 1 cm)^2) in
-    the look-ahead: rewards closing a grasp before the object has to move (0 = off). Measured (sampling, Shadow),
-    rot deg / trans cm / MPJPE mm at 0 -> 1: TACO 20:80 33.1 / 12.1 / 22 -> 25.8 / 9.5 / 47; DexMV 50:110 11.4 /
-    19.6 / 20 -> 18.1 / 19.1 / 67 (w_keypoint 0.1); synthetic lift box 5.4 / 0.85 / 16 -> 5.0 / 0.69 / 14: it pulls
-    the hand off the human's pose on the real clips without lifting their objects, so it is off by default"""
+    surface in the demo), the matching robot fingertip's distance to the object surface ((distance / 1 cm)^2) in the
+    look-ahead, to close a grasp before the object has to move; 0 = off (the default: on the real clips it pulls the
+    hand off the person's pose without lifting their objects)"""
+    # Measured on b22's DexMV transfers (seed 0), rot deg / trans cm, 0 -> 1: Shadow tseed 0 4.70 / 0.79 (S2 S3) -> 4.86
+    # / 0.51 (S1 S2 S3); EyeSight tseeds 1 / 2 12.1 / 18.7, 10.8 / 18.5 -> 14.7 / 7.11, 10.9 / 9.74 (the bottle carried
+    # 40-50 frames instead of 6-10, then dropped).
     w_hold: float = 1.0
-    """weight of the hold term (sampling planner) of a synthesized grasp whose open-loop replay carried the object:
-    from the grasp frame on, the hand keypoints' mean distance, in the object's frame, from where they held it in
-    the replay ((distance / 1 cm)^2). Measured on b22's DexMV transfers (seed 0), rot deg / trans cm, 0 -> 1:
-    Shadow tseed 0 4.70 / 0.79 (S2 S3) -> 4.86 / 0.51 (S1 S2 S3); EyeSight tseeds 1 / 2 12.1 / 18.7, 10.8 / 18.5 ->
-    14.7 / 7.11, 10.9 / 9.74 (the bottle carried 40-50 frames instead of 6-10, then dropped)"""
+    """weight of the hold term (sampling planner) of a synthesized grasp whose open-loop replay carried the object: from
+    the grasp frame on, the hand keypoints' mean distance, in the object's frame, from where they held it in the replay
+    ((distance / 1 cm)^2)"""
     hold_lost_cm: float = 5.0
     """the hold term is dropped for the rest of the run once the object is this far (cm) from the demo's: the grip
     is lost, and the hand should not chase a dropped object"""
@@ -101,22 +104,23 @@ class Args:
     """human fingertip-to-surface distance (m) below which the demo counts the fingertip as touching"""
 
     # ---- the grasp the plan starts from ----
+    # Every b22 DexMV transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm. Measured on
+    # b22's DexMV transfers (sampling, seed 0), rot deg / trans cm / MPJPE mm, auto vs demo: Shadow tseeds 0 / 1 / 2
+    # 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3), 8.64 / 1.11 / 59 (S3) vs 15.0 / 18.1 / 28, 10.5 / 19.5 / 18,
+    # 9.53 / 19.5 / 19; EyeSight tseeds 0 / 1 / 2 21.8 / 13.4 / 62, 14.7 / 7.11 / 59, 10.9 / 9.74 / 60 vs 9.2 / 16.0 /
+    # 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9
+    # runs, with residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9, and 6 of 9 again with the grasp
+    # aimed at the object's resting pose and carried along its smoothed motion (--grasp-carry-sigma; session 16 note),
+    # and 9 of 9 once the scene's friction is stiff (residual_train --impratio 10: the bottle no longer tilts out of the
+    # grip).
     grasp: Literal["auto", "demo", "synthesize"] = "auto"
     """demo: track the transferred plan's grasp; synthesize: replace it with one planned in the target scene
-    (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb
-    opposing, closed before the demo's lift, then carried along the demo's object motion); auto: where the demo
-    lifts its object but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less
-    than --grasp-lifted of the demo's rise, synthesize, and track the synthesized grasp if one of the candidates
-    lifts it by that much in its own replay (DexMV 50:110, whose fingers are under the lying bottle, inside the
-    table: every b22 transfer raised the bottle 0-2.5 cm of the demo's 33; TACO 20:80 4.4-11.5 of 17.7 cm).
-    Measured on b22's DexMV transfers (sampling, seed 0), rot deg / trans cm / MPJPE mm, auto vs demo: Shadow
-    tseeds 0 / 1 / 2 4.86 / 0.51 / 54 (S1 S2 S3), 6.09 / 1.19 / 56 (S3), 8.64 / 1.11 / 59 (S3) vs 15.0 / 18.1 / 28,
-    10.5 / 19.5 / 18, 9.53 / 19.5 / 19; EyeSight tseeds 0 / 1 / 2 21.8 / 13.4 / 62, 14.7 / 7.11 / 59, 10.9 / 9.74 /
-    60 vs 9.2 / 16.0 / 24, 5.5 / 3.31 / 26, 19.7 / 19.2 / 23: the bottle lifted, at the price of MPJPE against the
-    person's infeasible hand. Fragile: over MPC seeds 0 1 2 those Shadow transfers reach S3 in 6 of 9 runs, with
-    residual.pt v3's refined plans (stage 3 on the stiff table) in 3 of 9, and 6 of 9 again with the grasp aimed at
-    the object's resting pose and carried along its smoothed motion (--grasp-carry-sigma; session 16 note), and 9 of
-    9 once the scene's friction is stiff (residual_train --impratio 10: the bottle no longer tilts out of the grip)"""
+    (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb opposing,
+    closed before the demo's lift, then carried along the demo's object motion); auto: where the demo lifts its object
+    but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less than --grasp-lifted
+    of the demo's rise, synthesize, and track the synthesized grasp if one of the candidates lifts it by that much in
+    its own replay. The object then follows the demo, at the price of MPJPE against a person's hand the scene does not
+    allow (DexMV 50:110's fingers are under the lying bottle, inside the table)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -127,14 +131,15 @@ class Args:
     grasp_opposition: tuple[float, ...] = (0.1, 0.3)
     """synthesized grasp candidates: how far (m) the thumb's contact may move from the recorded thumb per unit of
     opposition gained (1 + n_thumb . n_fingers, 0 when the thumb pushes straight against the fingers)"""
+    # DexMV Shadow tseed 1 lifts the bottle only with the fingers-alone closing. On DexMV Shadow (b23's transfer) the 9
+    # of 64 candidates that lift the bottle replay at 45-49 mm MPJPE (the chosen one 48): which of them is taken cannot
+    # bring the grasp near the person's.
     grasp_start_raise: tuple[float, ...] = (0.03, 0.06)
-    """synthesized grasp candidates: the grasp pose is searched from the planned one raised this much (m), once
-    directly and once reached through the object first and then out of it, and each closed once from an open pose
-    it is reached from and once by the fingers alone (the open pose is the grasp with its fingers opened: DexMV
-    Shadow tseed 1 lifts the bottle only so). Every combination is planned and replayed open-loop in a copy of the
-    target MuJoCo; the one whose object follows the demo best (the MPC's tracking cost) is tracked. On DexMV Shadow
-    (b23's transfer) the 9 of 64 that lift the bottle replay at 45-49 mm MPJPE (the chosen one 48): which of them is
-    taken cannot bring the grasp near the person's"""
+    """synthesized grasp candidates: the grasp pose is searched from the planned one raised this much (m), once directly
+    and once reached through the object first and then out of it, and each closed once from an open pose it is reached
+    from and once by the fingers alone (the open pose is the grasp with its fingers opened). Every combination is
+    planned and replayed open-loop in a copy of the target MuJoCo; the one whose object follows the demo best (the MPC's
+    tracking cost) is tracked"""
     grasp_carry_sigma: float = 2.0
     """a synthesized grasp carries the object along the demo's motion low-passed with a Gaussian of this many frames
     (0 = as recorded): DexMV's video-estimated bottle jitters 5-10 mm and up to 8 deg per frame, and a hand that
@@ -158,15 +163,17 @@ class Args:
     # ---- sampling planner ----
     samples: int = 64
     """control sequences sampled per MPPI iteration (the current plan is always one of them)"""
+    # Measured, TACO 20:80 Shadow (one transfer.pt + residual.pt), rot deg / trans cm, seeds 0 / 1 / 2, at horizon 8: 32
+    # samples x 2 iterations 21.4 / 9.5, 23.3 / 9.9, 14.8 / 2.5 (no S level); 64 x 2: 12.5 / 1.59 (seed 0, S3); 32 x 4:
+    # 8.5 / 1.75 (S3); 64 x 4: 7.7 / 2.14, 5.7 / 1.29 (S3 both). At the same cost, horizon 4 x 8 iterations against 8 x
+    # 4 (b15's transfers, 64 samples): TACO Shadow 3.82 / 0.98, 4.65 / 1.67, 4.04 / 0.90 vs 7.11 / 2.00, 7.15 / 2.01,
+    # 6.27 / 1.94 (S3 all, S2 2 of 3 both); TACO EyeSight seeds 0 / 1 5.14 / 1.32, 4.20 / 0.92 vs 5.65 / 1.11, 6.25 /
+    # 1.10; DexMV (not lifted either way) Shadow 12.9 vs 11.6 deg, EyeSight 5.9 vs 9.9 deg. Horizon 4 x 4 iterations:
+    # TACO Shadow 7.04 / 1.41, 11.03 / 2.36, 6.20 / 1.78; 4 x 12: 4.16 / 1.15, 2.96 / 0.95 (seeds 0, 2) at 1.7x the
+    # time.
     iterations: int = 8
-    """MPPI iterations per frame. A frame costs samples x horizon x iterations look-ahead frames. Measured, TACO 20:80
-    Shadow (one transfer.pt + residual.pt), rot deg / trans cm, seeds 0 / 1 / 2, at horizon 8: 32 samples x 2
-    iterations 21.4 / 9.5, 23.3 / 9.9, 14.8 / 2.5 (no S level); 64 x 2: 12.5 / 1.59 (seed 0, S3); 32 x 4: 8.5 / 1.75
-    (S3); 64 x 4: 7.7 / 2.14, 5.7 / 1.29 (S3 both). At the same cost, horizon 4 x 8 iterations against 8 x 4 (b15's
-    transfers, 64 samples): TACO Shadow 3.82 / 0.98, 4.65 / 1.67, 4.04 / 0.90 vs 7.11 / 2.00, 7.15 / 2.01, 6.27 / 1.94
-    (S3 all, S2 2 of 3 both); TACO EyeSight seeds 0 / 1 5.14 / 1.32, 4.20 / 0.92 vs 5.65 / 1.11, 6.25 / 1.10; DexMV
-    (not lifted either way) Shadow 12.9 vs 11.6 deg, EyeSight 5.9 vs 9.9 deg. Horizon 4 x 4 iterations: TACO Shadow
-    7.04 / 1.41, 11.03 / 2.36, 6.20 / 1.78; 4 x 12: 4.16 / 1.15, 2.96 / 0.95 (seeds 0, 2) at 1.7x the time"""
+    """MPPI iterations per frame. A frame costs samples x horizon x iterations look-ahead frames; at the same cost a
+    short horizon with more iterations tracked better (4 x 8 against 8 x 4)"""
     temperature: float = 0.1
     """MPPI temperature as a fraction of the spread of the samples' costs (0 = keep the best sample)"""
     noise_root_pos: float = 0.01

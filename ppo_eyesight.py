@@ -106,12 +106,12 @@ class Args:
     """progressive: the ranges reach their maximum after this fraction of the PPO iterations"""
     success_threshold: float = 0.5
     """success: raise the difficulty when the success rate exceeds this"""
+    # Measured at 0: the level rose on lucky iterations to 0.8 while the training success rate stayed at 0.25, and then
+    # collapsed to 0.13.
     curriculum_window: int = 64
     """success: judge, after every iteration, the success rate of the last this many episodes spawned at the current
-    level (the window empties at each raise); 0 = the episodes of that one iteration, the literal 'success rate at
-    epoch k'.
-    One iteration ends only 16-32 episodes, so its rate is noise of +-0.1: measured, the level rose on lucky
-    iterations to 0.8 while the training success rate stayed at 0.25, and then collapsed to 0.13"""
+    level (the window empties at each raise); 0 = the episodes of that one iteration, the literal 'success rate at epoch
+    k' (one iteration ends only 16-32 episodes: its rate is noise of +-0.1)"""
     curriculum_steps: int = 10
     """success: number of increments from the fixed block to the full range (sets delta_s and delta_d)"""
 

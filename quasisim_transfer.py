@@ -76,28 +76,30 @@ class Args:
     curriculum_table: tuple[tuple[float, float, float, float, float, float], ...] | None = None
     """the curriculum itself, overriding the preset: rows of (alpha, d_c [m], k_n [N/m], k_d [N s/m], k_f [N/m], mu);
     stiffnesses are whole-hand values (each of P points gets 1/P); row 1 with alpha > 0 is the point-set stage"""
+    # Table 4's last step tightens everything 10x at once, and each of the three alone drops the object that row 8's
+    # controls hold (DexMV Shadow, row 8 11.5 deg / 1.4 cm: d_c 0 -> 59.7 / 7.1, 3x k_n -> 71 / 11, 10x k_f -> lost at
+    # frame 17). Measured at 1.5 (8 more simulators), Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7
+    # / 19.7 / 2.2 -> 3.0 / 20.1 / 1.8, TACO 11.2 / 11.3 / 11.3 -> 9.9 / 11.8 / 7.2; but identification then lowers the
+    # mass further (DexMV 0.086 -> 0.027 kg), MuJoCo is unchanged (sampling MPC seed 0: TACO 3.01 deg / 1.04 cm -> 2.76
+    # / 0.93, DexMV not lifted either way) and the transfer takes ~20 % longer (mean 259 vs 215 s, shared machine).
+    # Together with --lr 5e-4 --lr-actuation 5e-3 --contact-skin 0.003 --no-identify-mass, 0 -> 1.5 (transfer seed 0,
+    # final row, rot deg / trans cm): DexMV 80.1 / 12.4 -> 32.0 / 1.53 (held to frame 53 of 60), TACO 45.0 / 9.55 ->
+    # 56.3 / 6.96; adding --ctrl-iters 100 --patience 25, TACO 45.8 / 6.16 (rows 3-7 5.2 / 0.39, but the simulators from
+    # d_c 5 mm on stop after ~30 iterations without progress), 436 s.
     max_stiffening: float = 0.0
     """largest factor by which k_n and k_f may grow from one articulated simulator to the next: where the table jumps
-    further, intermediate simulators are inserted (k_n, k_f, k_d geometric, d_c and mu linear), named after the row
-    they follow (curriculum_08_1, ...); 0 = the table's rows only. Table 4's last step tightens everything 10x at once,
-    and each of the three alone drops the object that row 8's controls hold (DexMV Shadow, row 8 11.5 deg / 1.4 cm:
-    d_c 0 -> 59.7 / 7.1, 3x k_n -> 71 / 11, 10x k_f -> lost at frame 17). Measured at 1.5 (8 more simulators), Shadow,
-    final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.0 / 20.1 / 1.8, TACO 11.2 / 11.3 /
-    11.3 -> 9.9 / 11.8 / 7.2; but identification then lowers the mass further (DexMV 0.086 -> 0.027 kg), MuJoCo is
-    unchanged (sampling MPC seed 0: TACO 3.01 deg / 1.04 cm -> 2.76 / 0.93, DexMV not lifted either way) and the
-    transfer takes ~20 % longer (mean 259 vs 215 s, shared machine), so it is off by default. Together with --lr 5e-4
-    --lr-actuation 5e-3 --contact-skin 0.003 --no-identify-mass, 0 -> 1.5 (transfer seed 0, final row, rot deg /
-    trans cm): DexMV 80.1 / 12.4 -> 32.0 / 1.53 (held to frame 53 of 60), TACO 45.0 / 9.55 -> 56.3 / 6.96; adding
-    --ctrl-iters 100 --patience 25, TACO 45.8 / 6.16 (rows 3-7 5.2 / 0.39, but the simulators from d_c 5 mm on stop
-    after ~30 iterations without progress), 436 s"""
+    further, intermediate simulators are inserted (k_n, k_f, k_d geometric, d_c and mu linear), named after the row they
+    follow (curriculum_08_1, ...); 0 = the table's rows only (the default: at 1.5 the final row holds the object better
+    but MuJoCo does not gain and the transfer takes ~20 % longer)"""
+    # Measured: TACO Shadow 20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30
+    # at 0.038 (still on the table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object
+    # through curriculum rows 3-6 (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames
+    # 3x better (analytic alone 31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). With the compiled simulator the stiffest-row
+    # rollout takes 85-94 ms forward + backward at 4 on a 2-core machine whose tiny torch op takes 3.8 us
+    # (sweeps/bench_quasisim.sh), stages 1-2 ~90-150 s.
     substeps: int = 4
-    """simulator substeps per demo frame. Linearly implicit, so 1 is already stable, but not accurate: TACO Shadow
-    20:80, controls optimised at 4 substeps replayed at 1 / 4 / 8 leave the object at frame 30 at 0.038 (still on the
-    table) / 0.192 / 0.178 m against the reference 0.190 m; transfers at 4 keep the object through curriculum rows 3-6
-    (at 1 every row from 3 on lost it by frame 14) and predict MuJoCo's held-out 10 frames 3x better (analytic alone
-    31.1 deg / 4.13 cm -> 10.3 deg / 1.76 cm). Cost: 4x the work of 1; with the compiled simulator the stiffest-row
-    rollout takes 85-94 ms forward + backward at 4 on a 2-core machine whose tiny torch op takes 3.8 us
-    (sweeps/bench_quasisim.sh), stages 1-2 ~90-150 s"""
+    """simulator substeps per demo frame. Linearly implicit, so 1 is already stable, but not accurate; 4 keeps the
+    object through the curriculum and predicts MuJoCo 3x better, for 4x the work of 1"""
     init_velocity: str = "rest"
     """the object's velocity at frame 0: rest | demo (finite difference of frames 0-1; video pose estimates such as
     the DexMV mustard jump 60-90 deg a frame, which would start the object spinning)"""
@@ -107,19 +109,20 @@ class Args:
     lose the bin earlier) and builds the SDF in 164 s instead of 11-30"""
     contact_smoothing: float = 5e-4
     """width [m] of the softplus that switches hand contact on at d_c (gradients reach points that near)"""
+    # The TACO bin's ~1 mm walls read >= +0.5 mm on the 4 mm grid, and Table 4's last two rows hold the bin by 5-9
+    # points and drop it (not only for that: a lookup that makes such walls solid raised the touching points to 16 and
+    # still dropped it). Measured, Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: 0 -> 3 mm TACO 10.9 / 11.0 /
+    # 11.8 -> 4.3 / 5.2 / 5.3 (rot 33 -> 34 deg mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (rot 22 -> 33: the
+    # bottle is carried, no longer left on the table); at 5 mm TACO 2.2 / 3.6 / 2.5 (rot 18), DexMV 3.3 / 2.3 / 14.7
+    # (rot 42). In MuJoCo (residual + sampling MPC, seeds 0 / 1 / 2) 0 -> 3 mm: DexMV 0.82 / 0.87 / 1.22 -> 1.10 / 1.53
+    # / 19.6 cm (seed 2 not carried), TACO 0.69 / 0.85 / 0.78 -> 1.00 / 0.63 / 1.29 cm with S1 on 1 of 3 seeds (was 3;
+    # seed 0's plan no longer lifted the bin: synthesized grasp, MPJPE 25 -> 61 mm): Shadow mean 5.1 deg / 0.87 cm, S3 6
+    # / 6 -> 6.8 / 4.19, S3 5 / 6.
     contact_skin: float = 0.0
     """the hand meets the object this far [m] outside its mesh (the SDF minus a constant, in every row; penetration
-    figures are then depths below this skin). A wall thinner than about one --sdf-spacing is invisible at d_c = 0:
-    trilinear interpolation between grid nodes on its two sides never goes negative (the TACO bin's ~1 mm walls
-    read >= +0.5 mm on the 4 mm grid), and Table 4's last two rows hold the bin by 5-9 points and drop it (not only
-    for that: a lookup that makes such walls solid raised the touching points to 16 and still dropped it). Measured,
-    Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: 0 -> 3 mm TACO 10.9 / 11.0 / 11.8 -> 4.3 / 5.2 / 5.3 (rot
-    33 -> 34 deg mean), DexMV 4.3 / 19.0 / 19.7 -> 2.4 / 2.0 / 2.5 (rot 22 -> 33: the bottle is carried, no longer
-    left on the table); at 5 mm TACO 2.2 / 3.6 / 2.5 (rot 18), DexMV 3.3 / 2.3 / 14.7 (rot 42). The plan then grips a
-    3 mm fatter object, and in MuJoCo (residual + sampling MPC, seeds 0 / 1 / 2) it did worse: DexMV 0.82 / 0.87 /
-    1.22 -> 1.10 / 1.53 / 19.6 cm (seed 2 not carried), TACO 0.69 / 0.85 / 0.78 -> 1.00 / 0.63 / 1.29 cm with S1 on
-    1 of 3 seeds (was 3; seed 0's plan no longer lifted the bin: synthesized grasp, MPJPE 25 -> 61 mm): Shadow
-    mean 5.1 deg / 0.87 cm, S3 6 / 6 -> 6.8 / 4.19, S3 5 / 6. So it is off by default"""
+    figures are then depths below this skin). A wall thinner than about one --sdf-spacing is invisible at d_c = 0
+    (trilinear interpolation between grid nodes on its two sides never goes negative); a skin makes it solid, but the
+    plan then grips a fatter object and did worse in MuJoCo, so 0 is the default"""
     object_density: float = 400.0
     """kg/m^3 on the object's convex-hull volume: the initial mass of S (identified afterwards)"""
     num_points: int = 1000
@@ -132,53 +135,57 @@ class Args:
     """control-optimisation iterations per curriculum simulator (seed: 100)"""
     s_iters: int = 15
     """parameter-identification iterations per curriculum simulator, controls fixed (seed: 1000)"""
+    # DexMV Shadow 0.28 -> 0.086 kg over Table 4 (the YCB mustard bottle weighs 0.60 kg), TACO 0.63 -> 0.47 kg. Measured
+    # without it, Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.5 / 3.4 / 2.4
+    # (held in all three), TACO 11.2 / 11.3 / 11.3 -> 11.2 / 11.2 / 11.5 (lost either way). The seed's identification
+    # stays the default.
     identify_mass: bool = True
     """identify the object's mass and inertia along with its damping (seed); --no-identify-mass keeps them at
     --object-density's. With a kinematic hand only the ratio of contact stiffness to mass is observable, and each
-    simulator's identification lowers the mass, undoing part of the curriculum's stiffening: DexMV Shadow 0.28 ->
-    0.086 kg over Table 4 (the YCB mustard bottle weighs 0.60 kg), TACO 0.63 -> 0.47 kg. Measured without it,
-    Shadow, final row, transfer seeds 0 / 1 / 2, trans cm: DexMV 17.7 / 19.7 / 2.2 -> 3.5 / 3.4 / 2.4 (held in all
-    three), TACO 11.2 / 11.3 / 11.3 -> 11.2 / 11.2 / 11.5 (lost either way). The seed's identification stays the
-    default; the target simulators of stage 3 give the object --object-density's mass either way"""
+    simulator's identification lowers the mass, undoing part of the curriculum's stiffening; the target simulators of
+    stage 3 give the object --object-density's mass either way"""
+    # Measured at the seed's 5e-4 (--lr-actuation 5e-3), Shadow, rot deg / trans cm, 2e-3 -> 5e-4: human point set DexMV
+    # 50:110 10.1 / 1.59 -> 6.5 / 0.67, TACO 20:80 11.6 / 1.89 -> 3.5 / 0.26; robot point set 6.9 / 1.03 -> 3.7 / 0.28,
+    # 5.9 / 1.29 -> 2.6 / 0.24 (transfer seed 0); but the final row is no better (transfer seeds 0 / 1 / 2, trans cm:
+    # DexMV 2.2 / 19.4 / 17.1, TACO ~11 either way) and in MuJoCo (residual + sampling MPC) DexMV's bottle was carried
+    # on 2 of 3 seeds (1.06 / 19.6 / 0.71 cm) against 3 of 3 at 2e-3 (0.82 / 0.87 / 1.22); TACO 0.81 / 0.62 / 0.64 cm,
+    # S1 on 3 of 3 as at 2e-3 (seed 0: 0.69). So 2e-3 stays the default.
     lr: float = 2e-3
-    """Adam learning rate of the controls (rad, m; seed: 5e-4). At 2e-3 the point-set stages' losses oscillate and
-    early stopping keeps an early iterate. Measured at the seed's 5e-4 (--lr-actuation 5e-3), Shadow, rot deg / trans
-    cm, 2e-3 -> 5e-4: human point set DexMV 50:110 10.1 / 1.59 -> 6.5 / 0.67, TACO 20:80 11.6 / 1.89 -> 3.5 / 0.26;
-    robot point set 6.9 / 1.03 -> 3.7 / 0.28, 5.9 / 1.29 -> 2.6 / 0.24 (transfer seed 0); but the final row is no
-    better (transfer seeds 0 / 1 / 2, trans cm: DexMV 2.2 / 19.4 / 17.1, TACO ~11 either way) and in MuJoCo (residual
-    + sampling MPC) DexMV's bottle was carried on 2 of 3 seeds (1.06 / 19.6 / 0.71 cm) against 3 of 3 at 2e-3 (0.82
-    / 0.87 / 1.22); TACO 0.81 / 0.62 / 0.64 cm, S1 on 3 of 3 as at 2e-3 (seed 0: 0.69). So 2e-3 stays the default"""
+    """Adam learning rate of the controls (rad, m; seed: 5e-4). At 2e-3 the point-set stages' losses oscillate and early
+    stopping keeps an early iterate; the seed's 5e-4 tracks better there but not in the final row or in MuJoCo"""
     lr_actuation: float = 2e-2
     """Adam learning rate of the per-point actuation of the point-set stages (offset = alpha * a, m)"""
     lr_s: float = 2e-2
     """Adam learning rate of log S during identification"""
+    # Measured at 10 (Shadow, final row, rot deg / trans cm, 0 -> 10): DexMV 50:110 transfer seeds 0 / 1 42.3 / 4.32 ->
+    # 37.3 / 2.39 (row 9 grips the bottle with 34.5 N instead of 4.8), 15.4 / 18.96 -> 14.0 / 18.87 (dropped either way;
+    # rows 5-8 1.5-4.8 cm instead of 9.3-18.6), TACO 20:80 31.4 / 10.85 -> 31.8 / 11.22, for 2-2.5x the time; with
+    # --max-stiffening's combination (--lr 5e-4 --lr-actuation 5e-3 --contact-skin 0.003 --no-identify-mass
+    # --max-stiffening 1.5) DexMV seeds 0 / 1 / 2 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 / 2.71, 37.9 / 1.57 ->
+    # 9.9 / 1.03 (held to the last frame; mean 29.7 / 1.65 -> 16.9 / 1.80), TACO 52.0 / 7.11 (session 22 without: 56.3 /
+    # 6.96).
     horizon_step: int = 0
     """growing horizon for the curriculum rows' control optimisation: where a row's starting controls lose the object
-    from frame L on (lost_frame), the object term first covers frames [0, L + this many), then [0, L' + this many)
-    with L' the loss frame reached, and so on to the whole clip, each part up to --ctrl-iters iterations; 0 = the
-    whole clip at once. Why: frames after the loss dominate the object term but give no gradient (nothing touches
-    the object there), and early stopping sees no progress. A row whose start keeps the object is optimised as
-    without it. Measured at 10 (Shadow, final row, rot deg / trans cm, 0 -> 10): DexMV 50:110 transfer seeds 0 / 1
-    42.3 / 4.32 -> 37.3 / 2.39 (row 9 grips the bottle with 34.5 N instead of 4.8), 15.4 / 18.96 -> 14.0 / 18.87
-    (dropped either way; rows 5-8 1.5-4.8 cm instead of 9.3-18.6), TACO 20:80 31.4 / 10.85 -> 31.8 / 11.22, for 2-2.5x
-    the time; with --max-stiffening's combination (--lr 5e-4 --lr-actuation 5e-3 --contact-skin 0.003
-    --no-identify-mass --max-stiffening 1.5) DexMV seeds 0 / 1 / 2 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 /
-    2.71, 37.9 / 1.57 -> 9.9 / 1.03 (held to the last frame; mean 29.7 / 1.65 -> 16.9 / 1.80), TACO 52.0 / 7.11
-    (session 22 without: 56.3 / 6.96). Mixed, so it is off"""
+    from frame L on (lost_frame), the object term first covers frames [0, L + this many), then [0, L' + this many) with
+    L' the loss frame reached, and so on to the whole clip, each part up to --ctrl-iters iterations; 0 = the whole clip
+    at once (the default: mixed results, 2-2.5x the time). Why: frames after the loss dominate the object term but give
+    no gradient (nothing touches the object there), and early stopping sees no progress. A row whose start keeps the
+    object is optimised as without it"""
     patience: int = 10
     """early stopping: iterations without a relative improvement of `tol` end an optimisation"""
     tol: float = 1e-3
     """early stopping: relative loss improvement that counts"""
     w_obj: float = 1.0
     """weight of the object tracking term (seed eq. 2)"""
+    # DexMV 50:110 frame 0: 63 mm. Measured at 5 (transfer seeds 0 / 1, Shadow, residual + sampling MPC in MuJoCo, rot
+    # deg / trans cm / MPJPE mm): quasi-sim final-row MPJPE TACO 20:80 24.1 -> 13.4 mm (seed 0; 20: 10.5), TACO in
+    # MuJoCo seed 0 2.18 / 0.69 / 24.8 -> 1.88 / 0.66 / 23.0, seed 1 0.85 cm -> 2.28 / 0.77 / 23.8 (S1 all), but DexMV's
+    # bottle is lost on both seeds (0.82 / 0.87 cm -> 18.2 / 19.5 cm: no synthesized grasp from the person-like plan
+    # lifts it), so 1 stays.
     w_hand: float = 1.0
     """weight of the hand tracking term (seed eq. 3: keypoints [m]; point correspondences in stage 2). At 1 the rows
-    trade the hand for the object: Shadow MPJPE after kinematic retargeting 3.4 mm, final row 24-27 mm (DexMV 50:110
-    frame 0: 63 mm). Measured at 5 (transfer seeds 0 / 1, Shadow, residual + sampling MPC in MuJoCo, rot deg / trans
-    cm / MPJPE mm): quasi-sim final-row MPJPE TACO 20:80 24.1 -> 13.4 mm (seed 0; 20: 10.5), TACO in MuJoCo seed 0
-    2.18 / 0.69 / 24.8 -> 1.88 / 0.66 / 23.0, seed 1 0.85 cm -> 2.28 / 0.77 / 23.8 (S1 all), but DexMV's bottle is
-    lost on both seeds (0.82 / 0.87 cm -> 18.2 / 19.5 cm: no synthesized grasp from the person-like plan lifts it),
-    so 1 stays"""
+    trade the hand for the object (Shadow MPJPE after kinematic retargeting 3.4 mm, final row 24-27 mm); higher keeps
+    the hand nearer the person's, but then no grasp lifts DexMV's bottle in MuJoCo"""
     w_smooth: float = 0.1
     """weight of the controls' second differences (per frame^2, m / rad)"""
     w_limit: float = 10.0
@@ -187,13 +194,14 @@ class Args:
     """weight of the mean squared penetration depth [m] of hand points inside the object"""
     w_act: float = 1.0
     """weight of the squared per-point offsets alpha * a [m] (the point set stays near its hand)"""
+    # Measured: root acceleration robot point set -> final row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO
+    # 20:80) at 1; with knots 5 frames apart it stays 17 / 33. In MuJoCo (sampling MPC, both real clips, 3 seeds) 1 ->
+    # 5: Shadow 6.78 deg / 10.4 cm -> 8.74 / 4.86 (DexMV's bottle is lifted; TACO loses S2), EyeSight 7.45 / 10.3 ->
+    # 4.87 / 1.61; the transfer takes ~2x longer (later early stop).
     knot_every: int = 5
     """the curriculum rows optimise offsets of the controls at knots this many frames apart, linearly interpolated
     between them (1 = every frame on its own). Adam steps every coordinate by ~lr whatever its gradient's size, so
-    per-frame controls random-walk on the rows' noisy object gradients: root acceleration robot point set -> final
-    row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO 20:80); with knots 5 frames apart it stays 17 / 33.
-    In MuJoCo (sampling MPC, both real clips, 3 seeds) 1 -> 5: Shadow 6.78 deg / 10.4 cm -> 8.74 / 4.86 (DexMV's bottle
-    is lifted; TACO loses S2), EyeSight 7.45 / 10.3 -> 4.87 / 1.61; the transfer takes ~2x longer (later early stop)"""
+    per-frame controls random-walk on the rows' noisy object gradients; knots keep the motion smooth"""
     resume: bool = True
     """continue a run from runs/NAME/stages.pt (each finished stage is kept)"""
     video: bool = True

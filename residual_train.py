@@ -10,74 +10,10 @@ Writes runs/<run>/residual.pt, the input of mpc_track.py.
 Honest physics: in both target simulators the object is a free rigid body moved only by contact and gravity; the hand
 moves only through position actuators (finite force limits) on its joints, the six virtual root joints included.
 
-Design notes (measured on this 2-core machine, shared; see sweeps/bench_residual.sh):
-- One scene description: the hand's MjSpec + object + table is compiled once; PyBullet gets a URDF generated from that
-  compiled MjModel (bodies with several joints become chains of near-massless links; capsules = cylinder + 2 spheres;
-  meshes written as OBJ) and the hand's MuJoCo position actuators re-implemented as joint torques each physics step.
-  Keypoints and body frames agree to 1e-6 m at random poses (tests). Not reproduced in PyBullet: MuJoCo's armature
-  (added to the link inertia instead), tendon couplings (Shadow's distal joints follow J1 only in MuJoCo), hand
-  self-collision, soft-contact parameters.
-- Object collision (--object-collision auto): one convex hull when the hull is mostly the object itself (share of the
-  hull's volume inside the mesh, by winding numbers, >= CONVEX_SHARE), else a CoACD decomposition, cached on disk.
-  The mustard bottle: share 0.87 -> hull (CoACD: 2 parts, 657 vs 699 cm^3, same replay errors). The TACO clip's
-  object is an open storage bin held by its wall, fingers inside: share 0.13, its hull (1,576 cm^3) fills the
-  cavity the fingers are in and pushes the bin away at frame 0; CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s
-  once, cached) lets the retargeted grasp hold it (open-loop replay, Shadow: translation error 16.0 -> 7.1 cm).
-- Residual physics: the seed's local / global networks with knn region sampling (FPS, the seed's, as an option), at
-  small sizes by default
-  (ResidualConfig, 19k parameters; --seed-sizes for the seed's, 2.8M): 0.25 vs 0.42 CPU s per 19-frame training window
-  with the Shadow hand (analytic quasi sim alone 0.18 s). Accuracy of the two not compared (budget). The quasi
-  simulator's contact stays QuasiSim's; CorrectedSim adds the residual wrench, recomputed from the state each frame,
-  through QuasiSim.rollout's wrench_fn hook. The held-out mean error is made by a few lift windows where the analytic
-  quasi sim drops the held box and tumbles it 90-170 deg in 10 frames (target: 7-15 deg). Free 19-frame rollouts have
-  per-window gradient norms 3e-4 .. 9e5 and did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %). Teacher
-  forcing (--reset-every 3) + per-window unit gradients (--grad-norm unit), lr 1e-3, on a fixed buffer of 6 rollouts
-  around the quickstart transfer's controls, 3 fresh held-out rollouts: rotation error 38.4 -> 12.2 deg (-68 %),
-  translation 3.22 -> 0.81 cm (-75 %) after 300 steps (clip instead of unit, 100 steps: -6 % / -31 %); the TACO bin:
-  -13 % / -16 % at 100 steps, then worse (not solved). In the full loop the cut is a matter of budget: held-out
-  10-frame rotation / translation cut on the b5 transfers (MuJoCo; the seeded runs reproduce to the digit), TACO
-  Shadow 12 % / 7 % at 2 x 100 steps (fps, lr 1e-3), 45 % / 28 % at 2 x 300 (fit 200 s: over budget). knn regions
-  make a training window cheaper (`bash sweeps/bench_residual.sh regions`: 0.147 vs 0.207 s, 1.4x; in the loop the
-  fit took 37 vs 73 s for 2 x 100 steps) and cut as much or more: 2 x 300 knn steps, TACO Shadow 57 % / 59 %
-  (fit 105 s); with lr 3e-3 (the default): TACO Shadow 38 % / 46 %, TACO EyeSight
-  35 % / 38 %, DexMV Shadow 30 % / 31 % (1e-3: 26 % / 9 %), DexMV EyeSight 22 % / 12 %, DexMV Shadow in PyBullet
-  25 % / 20 %, against 12 / 7, 20 / -6, 15 / 15, -1 / 1 and 5 / 15 % at the old default (2 x 100 fps steps, lr 1e-3);
-  stage 3 86-135 s with two runs sharing the machine. Residual wrench bounded at RESIDUAL_LIMIT
-  m g: unbounded, the control optimisation's rollout diverged. Identifying S at the same time (--lr-S) made it worse.
-- Batching: the world-model fit's teacher-forced chunks of a window, and all held-out windows, roll out as one batch
-  of the quasi simulator (frame by frame together: one residual-network call per frame for all of them, fixed
-  shapes, contacts and regions as masks), and the contact sees only the hand points that can touch, per chunk
-  (QuasiSim.rollout's culling, guessed along the recording). `bash sweeps/bench_residual.sh batching`, TACO Shadow,
-  against the one-at-a-time code of 40236e8 in the same process: training window 0.217 -> 0.085 s (2.6x), 30
-  held-out windows 1.51 -> 0.88 s (1.7x), the same held-out loss to 1e-12. Stage 3 at the defaults, TACO Shadow
-  (b19's transfer), alone on the machine: 219 -> 123 s (fit 198 -> 93 s).
-- Control transformation: trained as an inverse model on the buffer (which PD targets took the hand from q_t to
-  q_{t+1} in the target simulator), since the target simulator gives no gradients. On top of it a fixed grip
-  (--grip, CorrectedSim.grip): the quasi simulator's contact acts from d_c before the surface, the target's only at
-  it, so a kinematically planned grasp barely touches there, and the Shadow fingers' PD servos are weak (kp 1 N m /
-  rad). Fingertips planned near the object get PD targets inside it that press with grip x m g each (m the target
-  scene's object mass) once the object stops them (K^-1 J^T f). TACO 20:80, Shadow, the same transfer.pt, seeded,
-  grip 0 -> 1: open-loop replay of the stage-3 controls 40.5 -> 47.6 deg, 12.7 -> 8.0 cm (the bin is carried
-  further); after the sampling MPC (64 x 4) 9.0 -> 7.7 deg, 1.68 -> 2.14 cm, MPJPE 30.4 -> 33.2 mm, S3 both: mixed,
-  one clip. DexMV 50:110 stays unlifted either way: the recorded grasp puts the thumb on top of the lying bottle
-  (outward normal +z, 15-21 mm off) and the fingers under it (normal -z, up to 13 mm inside), i.e. inside the table
-  it rests on; in MuJoCo every hand contact is then on the bottle's upper half (1.3-2.7 cm above its centre),
-  pressing down with 2-27 N, and none below, so nothing can lift it. synthesize_grasp plans a grasp the scene
-  allows instead (mpc_track --grasp auto uses it where the transferred plan does not lift the object).
-  TargetSim.reach, its collision-aware IK, converges (site errors 0 mm, no penetration) in 6 of 6 b22 DexMV
-  transfers x start heights 3 and 6 cm when it first reaches through the object and then out of it, against 7 of
-  12 reaching around it directly. Executing a reached grasp is the weak part: the PD-driven hand follows the plan
-  to 1.5-4 cm at the fingertips, so a squeeze planned 1 cm deep lands 2-3 cm off. Two things the video estimate
-  does to a grasp (session 16, DexMV Shadow, residual.pt v3, 3 transfer x 3 MPC seeds): aimed at the demo's bottle
-  at the grasp frame, which has drifted 0.8 cm sideways and 0.4 cm up from where the scene rests it, S3 in 3 of 9
-  runs; aimed at the resting pose, 4 of 9 (mean 13.2 deg / 3.07 cm); carried along the estimate's jitter (5-10 mm,
-  up to 8 deg per frame) the grasp shakes loose; along its smoothed motion (carry_sigma 2 frames) 6 of 9
-  (9.6 deg / 2.71 cm). All of that at MuJoCo's soft default friction (impratio 1), in which the lifted bottle also
-  tilted out of the grip; at the scene's impratio 10, 9 of 9 (7.8 deg / 1.03 cm). Not kept: re-aiming at the
-  bottle's pose in a first replay, and learning-control of the approach's lag (root 25 -> 7 mm): neither lifted in
-  more candidates.
-- torch runs single-threaded: the loop is many small ops and extra threads only contend (~10x slower at 2 threads
-  on the shared machine).
+Where each design choice was measured (2-core machine, shared; `sweeps/bench_residual.sh`), the docstring of the code
+it shaped says so: the PyBullet twin (BulletSim), object collision (object_collision_parts), the residual networks'
+size (ResidualConfig) and training (fit_world_model, world_model_loss), the control transformation and grip
+(ControlTransform, CorrectedSim.grip), grasp synthesis (synthesize_grasp, TargetSim.reach).
 """
 
 from __future__ import annotations
@@ -131,13 +67,13 @@ class Args:
     """CoACD concavity threshold (smaller = more parts)"""
     object_friction: float = 1.0
     """sliding friction of the object and the table (the hand keeps its own)"""
+    # Measured, DexMV Shadow (synthesized grasp, sampling MPC on the same residual.pt files): the 3 of 9 transfer x MPC
+    # seeds that lost S3 at 1 (the bottle tilted past 30 deg or dropped 20-30 frames after the lift) all reach S3 at 10,
+    # mean 9.6 deg / 2.71 cm -> 7.8 / 1.03, for ~13 % more time per step. An elliptic friction cone held as well but
+    # made the MPC 2x slower, so the cone stays pyramidal.
     impratio: float = 10.0
-    """MuJoCo's ratio of frictional to normal constraint impedance (PyBullet has no such setting). At MuJoCo's
-    default 1 friction is as soft as the normal contact, and a fingertip grasp lets its object creep and tilt out:
-    DexMV Shadow (synthesized grasp, sampling MPC on the same residual.pt files), the 3 of 9 transfer x MPC seeds that
-    lost S3 at 1 (the bottle tilted past 30 deg or dropped 20-30 frames after the lift) all reach S3 at 10, mean
-    9.6 deg / 2.71 cm -> 7.8 / 1.03, for ~13 % more time per step. An elliptic friction cone held as well but made
-    the MPC 2x slower, so the cone stays pyramidal"""
+    """MuJoCo's ratio of frictional to normal constraint impedance (PyBullet has no such setting). At MuJoCo's default 1
+    friction is as soft as the normal contact, and a fingertip grasp lets its object creep and tilt out"""
     object_mass: float | None = None
     """object mass (kg); default: the transfer's --object-density times the volume of the collision geometry, the
     solid the mesh encloses (TACO bin 0.19 kg, DexMV bottle 0.28 kg at 400 kg/m^3). Not the quasi simulator's S.mass:
@@ -163,21 +99,22 @@ class Args:
     """replay buffer length in frame transitions (seed 1,024)"""
     window: int = 19
     """world-model training rollout length in frames (seed 19)"""
+    # Measured (fit_world_model's notes: TACO Shadow rotation 12 % at 100 steps, 45 % at 300, fps regions); the 8
+    # real-clip rows (DexMV 50:110 / TACO 20:80 x Shadow / EyeSight x MuJoCo / PyBullet, transfer seed 0), rot / trans
+    # cut, 300 -> 500: Shadow DexMV 62 / 36, 63 / 49 -> 68 / 34, 55 / 30 %, TACO 34 / 38, 27 / 30 -> 33 / 42, 23 / 22 %;
+    # EyeSight DexMV -4 / -25, 6 / 26 -> -13 / -17, 0 / 16 %, TACO 27 / 44, 30 / 48 -> 26 / 46, 39 / 51 % (both cuts >=
+    # 30 % in 3 vs 4 of 8 rows, within the figure's noise).
     fit_steps: int = 300
-    """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with
-    it (module notes: TACO Shadow rotation 12 % at 100 steps, 45 % at 300, fps regions), but not beyond 300 at the
-    knn default: the 8 real-clip rows (DexMV 50:110 / TACO 20:80 x Shadow / EyeSight x MuJoCo / PyBullet, transfer
-    seed 0), rot / trans cut, 300 -> 500: Shadow DexMV 62 / 36, 63 / 49 -> 68 / 34, 55 / 30 %, TACO 34 / 38, 27 / 30
-    -> 33 / 42, 23 / 22 %; EyeSight DexMV -4 / -25, 6 / 26 -> -13 / -17, 0 / 16 %, TACO 27 / 44, 30 / 48 -> 26 / 46,
-    39 / 51 % (both cuts >= 30 % in 3 vs 4 of 8 rows, within the figure's noise)"""
+    """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with it up
+    to 300, not beyond at the knn default"""
+    # Measured at 10 (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out
+    # rollouts, trans / rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %,
+    # +11 / +4 -> +26 / +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator);
+    # stage 3 DexMV tseed 2 84 -> 135 s (each beside one other job): no single setting serves both clips.
     reset_every: int = 3
     """teacher forcing: world-model training restarts the quasi simulator's object state from the buffer's every this
-    many frames of a window; 0 = one rollout through the window (seed). Held-out evaluation and early stopping always
-    roll freely through eval_length frames. Measured (module notes): 3 cuts the held-out error, 0 does not. At 10
-    (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out rollouts, trans /
-    rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %, +11 / +4 -> +26 /
-    +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator); stage 3 DexMV
-    tseed 2 84 -> 135 s (each beside one other job): no single setting serves both clips"""
+    many frames of a window; 0 = one rollout through the window (seed), which did not learn (fit_world_model's notes).
+    Held-out evaluation and early stopping always roll freely through eval_length frames"""
     val_rollouts: int = 3
     """buffer trajectories (the newest) held out for the world-model fit's early stopping: the networks keep the
     state with the lowest loss on them. Measured on the 8 real-clip rows x seeds 0, 1 (session 6 note): 1 (the old
@@ -206,24 +143,25 @@ class Args:
     w_penetration: float = 0.01
     """weight of hand-object penetration (per mm^2) in control optimisation"""
     grip: float = 1.0
-    """grip of the control transformation: every planned fingertip near the object (GRIP_RADIUS) gets finger PD
-    targets that press it into the surface with this many times the object's weight in the target scene once the object
-    stops it; 0 = the planned joint angles only (the quasi simulator's contact starts d_c before the surface, the
-    target's at it, so a kinematic plan barely touches there). See the module notes for the measurement"""
+    """grip of the control transformation: every planned fingertip near the object (GRIP_RADIUS) gets finger PD targets
+    that press it into the surface with this many times the object's weight in the target scene once the object stops
+    it; 0 = the planned joint angles only (the quasi simulator's contact starts d_c before the surface, the target's at
+    it, so a kinematic plan barely touches there; measured in CorrectedSim.grip's docstring)"""
     threads: int = 2
     """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
+    # The cut figures quoted elsewhere in this file were measured at 8 unless said. One row's fitted networks (transfer
+    # seed 0, residual seed 0) judged on 4 more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo 27 / 35, 18
+    # / 29, 20 / 31, 25 / 37 (the default draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17, 9 / -7, 5 /
+    # 4, -6 / -18; at 24: 25 / 33, 23 / 33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. At 24 (and the refined
+    # set too) the part of a DexMV Shadow run outside stage 3 took 68 s in MuJoCo and 126 s in PyBullet, against 41 and
+    # 44 at 8 in an earlier session (beside another job both times, but on a day the machine ran stage 3 itself ~1.6x
+    # slower; --refined-rollouts). 8 real-clip rows, transfer seed 0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of
+    # 8 rows for --seed 0, 1, 2.
     eval_rollouts: int = 24
     """held-out target rollouts (fresh noise around the controls the last iteration sampled) for the world-model
-    accuracy figures (the JSON's world_model), 10-frame windows every 5 frames of each; the cut figures quoted
-    elsewhere in this file were measured at 8 unless said. The draw alone moves the cut: one row's fitted networks
-    (transfer seed 0, residual seed 0) judged on 4 more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo
-    27 / 35, 18 / 29, 20 / 31, 25 / 37 (the default draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17,
-    9 / -7, 5 / 4, -6 / -18; at 24: 25 / 33, 23 / 33, 27 / 36, 22 / 31 and 1 / 3, 6 / -1, 7 / 2, -7 / -13. At 24 (and
-    the refined set too) the part of a DexMV Shadow run outside stage 3 took 68 s in MuJoCo and 126 s in PyBullet,
-    against 41 and 44 at 8 in an earlier session (beside another job both times, but on a day the machine ran stage 3
-    itself ~1.6x slower; --refined-rollouts). Even so one row's cut moves by 10-20 points between --seed 0, 1, 2 (the
-    fit's own spread; 8 real-clip rows, transfer seed 0, at 8 rollouts: both cuts >= 30 % in 3, 4 and 3 of 8 rows):
-    compare settings over seeds"""
+    accuracy figures (the JSON's world_model), 10-frame windows every 5 frames of each. The draw itself moves the cut by
+    ~10-30 points at 8 rollouts and ~3 at 24; a row's cut also moves 10-20 points between --seed values (the fit's own
+    spread): compare settings over seeds"""
     refined_rollouts: int = 8
     """held-out target rollouts around the refined controls (the JSON's world_model_refined: states the buffer
     never saw, where the control optimisation may exploit the model's errors); a side figure, kept at 8 because
@@ -306,7 +244,13 @@ def _decompose(mesh: trimesh.Trimesh, method: str, threshold: float) -> list[tri
 
 def object_collision_parts(vertices: np.ndarray, faces: np.ndarray, method: str, threshold: float = 0.08):
     """Convex pieces (list of (V,3) float64, (F,3) int32) that stand in for the object mesh in collision; auto and
-    coacd are cached on disk by mesh, method and threshold (a scan's decomposition takes about a minute)."""
+    coacd are cached on disk by mesh, method and threshold (a scan's decomposition takes about a minute).
+    auto: one convex hull when the hull is mostly the object itself (share of the hull's volume inside the mesh, by
+    winding numbers, >= CONVEX_SHARE), else CoACD. Measured: the mustard bottle has share 0.87 -> hull (CoACD: 2
+    parts, 657 vs 699 cm^3, the same replay errors); the TACO bin, an open box held by its wall with the fingers
+    inside, 0.13: its hull (1,576 cm^3) fills the cavity the fingers are in and pushes the bin away at frame 0,
+    CoACD (threshold 0.08: 33 parts, 464 cm^3, ~40 s once) lets the retargeted grasp hold it (open-loop replay,
+    Shadow: translation error 16.0 -> 7.1 cm)."""
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces, np.int64), process=True)
     if method == "hull":
         hulls = [mesh.convex_hull]
@@ -467,7 +411,10 @@ class TargetSim:
         excepted: the fingertips meant to press into it) or the table, the object held at the given pose in a
         planning copy of the scene (the simulation itself is not touched). Damped least squares on the site errors
         and the violated contacts, joint limits and couplings held (fixed_root: the root too, only the fingers
-        move). Returns q and the remaining site errors (mm) and deepest penetration (mm)."""
+        move). Returns q and the remaining site errors (mm) and deepest penetration (mm).
+        Measured on b22's DexMV transfers x start heights 3 and 6 cm: converges (site errors 0 mm, no penetration)
+        in 6 of 6 when it first reaches through the object and then out of it (synthesize_grasp's kinematic_first),
+        against 7 of 12 reaching around it directly."""
         m, d = self.model, mujoco.MjData(self.model)
         lo, hi = self.hand.joint_range[:, 0], self.hand.joint_range[:, 1]
         driven = np.ones(len(q), bool)  # coupled joints follow their drivers (project_qpos), so they take no step
@@ -730,7 +677,11 @@ def mjcf_to_urdf(m: mujoco.MjModel, root: int, mesh_dir: str, name: str) -> tupl
 class BulletSim(TargetSim):
     """PyBullet twin of the MuJoCo scene. The hand's position actuators are reproduced exactly as MuJoCo defines
     them (force = gain*ctrl + bias0 + bias1*length + bias2*velocity, clamped to forcerange, mapped to joint torques
-    through the actuator moment) and applied as joint torques each physics step, with the joints' passive damping."""
+    through the actuator moment) and applied as joint torques each physics step, with the joints' passive damping.
+    Built from a URDF generated from the compiled MjModel (mjcf_to_urdf; capsules = cylinder + 2 spheres, meshes
+    as OBJ): keypoints and body frames agree with MuJoCo to 1e-6 m at random poses (tests). Not reproduced:
+    MuJoCo's armature (added to the link inertia instead), tendon couplings (Shadow's distal joints follow J1 only
+    in MuJoCo), hand self-collision, soft-contact parameters."""
 
     sim = "pybullet"
 
@@ -1017,7 +968,17 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     closing it moves no root joint. Plan: the planned hand rises straight up, moves to GRASP_HOVER above its open
     approach pose, descends to it, closes, and from the lift on its root moves with the demo's object (fingers
     held), its motion low-passed with a Gaussian of carry_sigma frames (smoothed_motion). Planning only: the object
-    moves in simulation through contact alone. Both closings share the grasp pose, reached once."""
+    moves in simulation through contact alone. Both closings share the grasp pose, reached once.
+    Why (DexMV 50:110): the recorded grasp puts the thumb on top of the lying bottle and the fingers under it, i.e.
+    inside the table it rests on; replayed in MuJoCo every hand contact is on the bottle's upper half (1.3-2.7 cm
+    above its centre), pressing down with 2-27 N, and the transferred plan cannot lift it, with or without grip.
+    Measured with mpc_track (DexMV Shadow, 3 transfer x 3 MPC seeds, session 16): aimed at the demo's bottle at
+    the grasp frame (drifted 0.8 cm sideways, 0.4 cm up from where the scene rests it) S3 in 3 of 9 runs, at the
+    resting pose 4 of 9, carried along the estimate's jitter (5-10 mm, up to 8 deg per frame) the grasp shakes
+    loose, along its smoothed motion (carry_sigma 2) 6 of 9, and at the scene's impratio 10 instead of 1, 9 of 9
+    (7.8 deg / 1.03 cm). The weak part is executing the grasp: the PD-driven hand follows the plan to 1.5-4 cm at
+    the fingertips. Not kept: re-aiming at the bottle's pose in a first replay, and learning-control of the
+    approach's lag (root 25 -> 7 mm): neither lifted in more candidates."""
     t_lift = demo_lift_frame(demo)
     if t_lift is None or t_lift - 1 < GRASP_FRAMES:
         raise qt.InputError(f"grasp synthesis needs the demo to lift its object after frame {GRASP_FRAMES} "
@@ -1223,6 +1184,11 @@ VEL_SCALE = 0.1
 
 @dataclass
 class ResidualConfig:
+    """Sizes of the residual networks: small by default (19k parameters; --seed-sizes gives the seed's, 2.8M), 0.25 vs
+    0.42 CPU s per 19-frame training window with the Shadow hand (the analytic quasi simulator alone 0.18 s); their
+    accuracy was not compared (budget). knn regions are cheaper than the seed's FPS (bench_residual.sh regions:
+    0.147 vs 0.207 s per window) and cut the held-out error as much or more (TACO Shadow, 2 x 300 steps: 57 / 59 %)."""
+
     contact_radius: float = 0.01
     """a hand point closer than this to the object surface (SDF) is a contact for the local network [m]"""
     max_contacts: int = 16
@@ -1450,7 +1416,12 @@ class CorrectedSim(torch.nn.Module):
         """PD-target offsets (T, nu) that press each fingertip near the object (weight 1 within GRIP_RADIUS[0] of
         the surface, fading to 0 at GRIP_RADIUS[1]) into it with grip_n newtons once the object stops the finger:
         the finger joints' share of the fingertip force, K^-1 J^T (-n grip_n). The root keeps its plan (it carries
-        the object like an arm). A constant of the plan: no gradient flows through it."""
+        the object like an arm). A constant of the plan: no gradient flows through it.
+        Why: the quasi simulator's contact acts from d_c before the surface, the target's only at it, so a grasp
+        planned there barely touches in the target, and the Shadow fingers' PD servos are weak (kp 1 N m / rad).
+        Measured, TACO 20:80, Shadow, one transfer.pt, seeded, grip 0 -> 1: open-loop replay of the stage-3
+        controls 40.5 -> 47.6 deg, 12.7 -> 8.0 cm (the bin is carried further); after the sampling MPC (64 x 4)
+        9.0 -> 7.7 deg, 1.68 -> 2.14 cm, MPJPE 30.4 -> 33.2 mm, S3 both: mixed, one clip."""
         ct = self.control
         out = torch.zeros(len(q), len(ct.actuated), dtype=q.dtype)
         if float(ct.grip_n) == 0.0:
@@ -1503,7 +1474,9 @@ class ControlTransform(torch.nn.Module):
     """Quasi-simulator controls -> target-simulator PD targets (seed C.3): the joint targets of the next frame plus
     a residual predicted from the hand and object geometry (PointNet-style max-pooled point features, relative to
     the wrist) and the joint controls (q_t, q_{t+1}, their difference) with the object's pose. It learns what the
-    target's PD servos lose: gravity sag, lag, and the push-back of contact."""
+    target's PD servos lose: gravity sag, lag, and the push-back of contact.
+    Trained as an inverse model on the buffer (which PD targets took the hand from q_t to q_{t+1} in the target
+    simulator), because the target simulator gives no gradients."""
 
     def __init__(self, cfg: ControlConfig, nq: int, actuated: np.ndarray, ctrl_scale: np.ndarray,
                  ctrl_gain: np.ndarray, grip_n: float):
@@ -1595,7 +1568,11 @@ def world_model_loss(st: Stage3, windows: list, length: int, use_residual=True, 
     analytic simulator drops a held object it tumbles it chaotically; over a few frames the same error is a plain,
     learnable fall). Returns the loss (per window the chunks' mean losses over their frames, weighted by their frame
     counts; mean over windows), per chunk (= per window without teacher forcing) the translation error cm and
-    rotation error deg (chunks, chunk length + 1), and the rollout."""
+    rotation error deg (chunks, chunk length + 1), and the rollout.
+    One batch of the quasi simulator, frame by frame (one residual-network call per frame for all chunks), the
+    contact seeing only the hand points that can touch, per chunk (QuasiSim.rollout's culling). Measured against
+    the one-at-a-time code of 40236e8 (bench_residual.sh batching, TACO Shadow): training window 0.217 -> 0.085 s,
+    30 held-out windows 1.51 -> 0.88 s, the same held-out loss to 1e-12; stage 3 at the defaults 219 -> 123 s."""
     nq = st.sim.nq_hand
     k = reset_every if reset_every > 0 else length
     chunks = [(s, t, min(k, t0 + length - t)) for s, t0 in windows for t in range(t0, t0 + length, k)]
@@ -1645,7 +1622,16 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     evaluation), checked every val_every steps. Single random windows say nothing about progress (the analytic
     simulator's own loss ranges over 0..400 between windows), and the fit can make held-out transitions worse, so
     the kept state starts as the one it was given: never worse on the held-out trajectories than before this fit.
-    Returns that held-out loss before ("first") and at the kept state ("last")."""
+    Returns that held-out loss before ("first") and at the kept state ("last").
+    Why teacher forcing and unit gradients: free 19-frame rollouts have per-window gradient norms 3e-4 .. 9e5 and
+    did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %); --reset-every 3 + --grad-norm unit, lr 1e-3, on
+    a fixed buffer of 6 rollouts around the quickstart transfer's controls cut 3 fresh held-out rollouts' rotation
+    error 38.4 -> 12.2 deg and translation 3.22 -> 0.81 cm in 300 steps (clip instead of unit, 100 steps: -6 % /
+    -31 %). In the full loop the cut is a matter of steps and lr: at 2 x 300 knn steps, lr 3e-3 (the defaults) TACO
+    Shadow 38 / 46 %, TACO EyeSight 35 / 38 %, DexMV Shadow 30 / 31 % (lr 1e-3: 26 / 9 %), DexMV EyeSight 22 / 12 %,
+    against 12 / 7, 20 / -6, 15 / 15 and -1 / 1 % at 2 x 100 FPS steps, lr 1e-3. The residual wrench is bounded
+    (soft_limit, RESIDUAL_LIMIT m g): unbounded, the control optimisation's rollout diverged. Identifying S at the
+    same time (--lr-S) made the cut worse."""
     held = len(buf.states) > 1  # a lone trajectory is trained on and judged on
     first_val = len(buf.states) - min(val_rollouts, len(buf.states) - 1) if held else 0
     train = [w for w in buf.windows(length) if not held or w[0] < first_val]
