@@ -28,7 +28,6 @@ import mujoco.rollout  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.ndimage  # noqa: E402
 import torch  # noqa: E402
-import tyro  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -1011,7 +1010,7 @@ def main(args: Args) -> dict:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Args))
+        main(qt.cli(Args))
     except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -28,11 +28,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
-import tyro  # noqa: E402
 from mujoco import rollout  # noqa: E402
 from torch.distributions.normal import Normal  # noqa: E402
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 from tqdm import tqdm  # noqa: E402
+
+from quasisim_transfer import cli  # noqa: E402  (tyro.cli with each option's help as one paragraph)
 
 ROOT = pathlib.Path(__file__).resolve().parent
 HAND_XML = ROOT / "assets" / "eyesight_hand.xml"
@@ -934,4 +935,4 @@ def main(args: Args) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(cli(Args))

@@ -19,6 +19,7 @@ import json
 import os
 import pathlib
 import pickle
+import re
 import sys
 import time
 import warnings
@@ -247,6 +248,20 @@ MANO_FINGER_WEBS = (((0, 1),), ((1, 2),), ((1, 2), (2, 3)), ((2, 3), (3, 4)), ((
 
 class InputError(Exception):
     """Bad user input (a file, a field, an option): main prints the message and exits with code 2."""
+
+
+def cli(args_class):
+    """tyro.cli(args_class), every field's --help text one paragraph: tyro 1.0.17 joins a docstring's lines before it
+    dedents them, so each indented continuation line kept its line break and the help wrapped raggedly."""
+    field_docstring = tyro._docstrings.get_field_docstring
+    if not getattr(field_docstring, "reflows", False):
+        def reflowed(*a):
+            text = field_docstring(*a)
+            return None if text is None else re.sub(r"(?<!\n)\n(?!\n)", " ", text)
+
+        reflowed.reflows = True
+        tyro._docstrings.get_field_docstring = reflowed
+    return tyro.cli(args_class)
 
 
 @dataclass
@@ -3592,4 +3607,4 @@ if __name__ == "__main__":
     # types, and a __main__ module's NamedTuples are new types in every process (each run would recompile, ~1 min)
     import quasisim_transfer
 
-    quasisim_transfer.main(tyro.cli(quasisim_transfer.Args))
+    quasisim_transfer.main(quasisim_transfer.cli(quasisim_transfer.Args))

@@ -36,7 +36,6 @@ import pybullet as pb
 import scipy.ndimage
 import torch
 import trimesh
-import tyro
 from scipy.spatial.transform import Rotation
 
 import quasisim_transfer as qt
@@ -62,7 +61,7 @@ class Args:
     """largest physics step (s); the step is 1/(fps * steps_per_frame) with the fewest substeps that respect it"""
     object_collision: str = "auto"
     """object collision geometry from its mesh: hull (one convex hull) | coacd (convex decomposition, cached under
-    ~/.cache) | auto (hull for a nearly convex object, else coacd; see the module notes)"""
+    ~/.cache) | auto (hull for a nearly convex object, else coacd; measured in _decompose)"""
     coacd_threshold: float = 0.08
     """CoACD concavity threshold (smaller = more parts)"""
     object_friction: float = 1.0
@@ -1209,7 +1208,7 @@ class ResidualConfig:
     """prediction MLP widths after the max-pool (seed 512, 256, 128)"""
     sampling: Literal["knn", "fps"] = "knn"
     """region sampling: knn (the points nearest the region's centre) | fps (farthest point sampling, seed: a Python
-    loop per point, 1.4x the cost of a training window for no measured accuracy gain; module notes)"""
+    loop per point, 1.4x the cost of a training window for no measured accuracy gain; ResidualConfig's notes)"""
 
 
 def _mlp(sizes, last_zero=False) -> torch.nn.Sequential:
@@ -2127,7 +2126,7 @@ def main(args: Args) -> dict:
 
 if __name__ == "__main__":
     try:
-        main(tyro.cli(Args))
+        main(qt.cli(Args))
     except qt.InputError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

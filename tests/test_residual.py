@@ -2,6 +2,7 @@
 
 import json
 import pathlib
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import mujoco
@@ -566,3 +567,20 @@ def test_grip_presses_near_fingertips_into_the_object(hand):
     assert torch.all(st.corrected.grip(far, pos, quat) == 0)
     _, st0, _ = push_stage3(hand, grip=0.0)
     assert torch.all(st0.corrected.grip(q, pos, quat) == 0)
+
+
+@dataclass
+class _TwoLineHelp:
+    knob: int = 1
+    """first half of the help,
+    second half of the help"""
+
+
+def test_help_shows_each_multiline_docstring_as_one_paragraph(capsys, monkeypatch):
+    # tyro 1.0.17 keeps the line breaks of an indented field docstring; qt.cli (used by every script's main) joins them
+    monkeypatch.setenv("COLUMNS", "200")
+    monkeypatch.setattr("sys.argv", ["script.py", "--help"])
+    with pytest.raises(SystemExit) as exit_:
+        rt.qt.cli(_TwoLineHelp)
+    assert exit_.value.code == 0
+    assert "first half of the help, second half of the help" in capsys.readouterr().out
