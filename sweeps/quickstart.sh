@@ -4,7 +4,8 @@
 #   stage 1-2  quasisim_transfer.py  -> runs/quickstart/transfer.pt
 #   stage 3    residual_train.py     -> runs/quickstart_residual/residual.pt
 #   stage 5    mpc_track.py          -> runs/quickstart_mpc/result/{video.mp4,errors.png,metrics.json,rollout.npz,...}
-# Env: RUN (run-name prefix, default quickstart), DEMO, HAND, SIM, PLANNER override the defaults.
+# Env: RUN (run-name prefix, default quickstart), DEMO, FRAMES (START:END of DEMO), HAND, SIM, PLANNER override the
+# defaults; a person's clip: DEMO=../shared/data/dexmv_relocate_mustard FRAMES=50:110 RUN=dexmv bash sweeps/quickstart.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -13,8 +14,10 @@ DEMO="${DEMO:-synthetic:lift:box}"
 HAND="${HAND:-shadow}"
 SIM="${SIM:-mujoco}"
 PLANNER="${PLANNER:-sampling}"
+FRAMES_ARG=()
+if [[ -n "${FRAMES:-}" ]]; then FRAMES_ARG=(--frames "$FRAMES"); fi
 start=$(date +%s.%N)
-python quasisim_transfer.py --demo "$DEMO" --hand "$HAND" --run-name "$RUN"
+python quasisim_transfer.py --demo "$DEMO" "${FRAMES_ARG[@]}" --hand "$HAND" --run-name "$RUN"
 python residual_train.py --transfer "runs/$RUN/transfer.pt" --sim "$SIM" --run-name "${RUN}_residual"
 python mpc_track.py --transfer "runs/$RUN/transfer.pt" --residual "runs/${RUN}_residual/residual.pt" --sim "$SIM" \
   --planner "$PLANNER" --run-name "${RUN}_mpc"
