@@ -11,7 +11,7 @@ Honest physics: in both target simulators the object is a free rigid body moved 
 moves only through position actuators (finite force limits) on its joints, the six virtual root joints included.
 
 Where each design choice was measured (2-core machine, shared; `sweeps/bench_residual.sh`), the docstring of the code
-it shaped says so: the PyBullet twin (BulletSim), object collision (object_collision_parts), the residual networks'
+it shaped says so: the PyBullet twin (BulletSim), object collision (_decompose), the residual networks'
 size (ResidualConfig) and training (fit_world_model, world_model_loss), the control transformation and grip
 (ControlTransform, CorrectedSim.grip), grasp synthesis (synthesize_grasp, TargetSim.reach).
 """
