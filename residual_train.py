@@ -934,7 +934,7 @@ GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their g
 # 8 cm above the approach pose: 8-9 cm from the person's hand for the first 10 frames. Measured on DexMV 50:110
 # (mpc_track, sampling, MPC seeds 0 / 1 / 2; rot deg / trans cm / MPJPE mm, means; S1, S3 of 3), Shadow (pl27's
 # transfer and residual): that plan 5.9 / 0.72 / 56.3, S1 0, S3 3; starting at the approach pose itself 21.9 / 5.92
-# / 44.0, S3 1 (the bottle is dropped); 2 cm above 5.9 / 0.86 / 44.0, S1 2, S3 3; 3 cm 5.4 / 0.78 / 45.3, S1 2, S3 3;
+# / 44.0, S3 1 (the bottle is dropped); 2 cm above 5.9 / 0.86 / 44.0, S1 2, S3 3; 3 cm 5.1 / 0.73 / 45.7, S1 2, S3 3;
 # 5 cm 4.8 / 0.68 / 49.9, S1 3, S3 3; EyeSight (b27's transfer) that plan 13.3 / 6.42 / 55.5, S3 1; 3 cm 8.0 / 1.73 /
 # 48.0, S3 3. Candidates that lift the bottle: 9-12 of 64 -> 18-24 (Shadow), 7-21 -> 37-48 (EyeSight)
 GRASP_HOVER = 0.03
