@@ -115,12 +115,11 @@ class Args:
     grasp: Literal["auto", "demo", "synthesize"] = "auto"
     """demo: track the transferred plan's grasp; synthesize: replace it with one planned in the target scene
     (residual_train.synthesize_grasp: fingertips on the object's sides where they clear the table, the thumb opposing,
-    the hand starting just above its approach pose, closed before the demo's lift, then carried along the demo's
-    object motion); auto: where the demo lifts its object but the transferred plan, replayed open-loop in a copy of
-    the target MuJoCo, raises it by less than --grasp-lifted of the demo's rise, synthesize, and track the synthesized
-    grasp if one of the candidates lifts it by that much in its own replay. The object then follows the demo, at the
-    price of MPJPE against a person's hand the scene does not allow (DexMV 50:110's fingers are under the lying
-    bottle, inside the table)"""
+    closed before the demo's lift, then carried along the demo's object motion); auto: where the demo lifts its object
+    but the transferred plan, replayed open-loop in a copy of the target MuJoCo, raises it by less than --grasp-lifted
+    of the demo's rise, synthesize, and track the synthesized grasp if one of the candidates lifts it by that much in
+    its own replay. The object then follows the demo, at the price of MPJPE against a person's hand the scene does not
+    allow (DexMV 50:110's fingers are under the lying bottle, inside the table)"""
     grasp_lifted: float = 0.15
     """auto: the share of the demo object's rise below which the transferred plan counts as not lifting it"""
     grasp_press: tuple[float, ...] = (0.005, 0.01, 0.02, 0.04)
@@ -325,7 +324,6 @@ def plan_grasp(args: Args, sim, hand, demo: Demo, ref: Reference, q_plan: np.nda
                                     kinematic_first, (False, True), args.seed, args.grasp_carry_sigma)
         for fingers_close, (q, info) in zip((False, True), plans, strict=True):
             ctrl = grasp_controls(corrected, hand, demo, q)
-            sim.start_at(q[0])
             cost, rise, replayed = open_loop_cost(sim, ref, ctrl, args)
             tried.append(dict(press=press, opposition=opposition, start_raise=start_raise,
                               kinematic_first=kinematic_first, fingers_close=fingers_close, open_loop_cost=cost,
@@ -932,8 +930,6 @@ def main(args: Args) -> dict:
     q_nominal, nominal, ref, grasp = choose_grasp(args, hand, demo, q0, physics, ref, nominal_qpos(transfer, residual),
                                                   nominal)
     grasp_wall_s = time.time() - t_grasp
-    if grasp["grasp"] == "synthesized":  # its hand starts above its approach pose, not where the transfer's does
-        q0 = q_nominal[0]
 
     name, run_dir = make_run_dir(args)
     result_dir = os.path.join(run_dir, "result")

@@ -351,17 +351,13 @@ class TargetSim:
             while c > 0 and c != root:
                 c = m.body_parentid[c]
             self.hand_body_mask[b] = c == root
-        self.start_at(np.zeros(self.nq_hand) if q0 is None else q0)
-        self._points = None
-
-    def start_at(self, q0) -> None:
-        """Every reset() from now on starts the hand at joint positions q0, moved out of the object first."""
-        self.q0 = np.asarray(q0, np.float64).copy()
+        self.q0 = np.zeros(self.nq_hand) if q0 is None else np.asarray(q0, np.float64).copy()
         if self.q0.shape != (self.nq_hand,):
             raise qt.InputError(f"q0 has shape {self.q0.shape}, the hand has {self.nq_hand} joints")
         self.start_penetration_mm = (0.0, 0.0)
-        if self.has_object and self.phys.start_clearance >= 0:
-            self.q0, self.start_penetration_mm = self._separated(self.q0, self.phys.start_clearance)
+        if self.has_object and phys.start_clearance >= 0:
+            self.q0, self.start_penetration_mm = self._separated(self.q0, phys.start_clearance)
+        self._points = None
 
     def _separated(self, q: np.ndarray, clearance: float, iters: int = 60) -> tuple[np.ndarray, tuple]:
         """The hand's start pose moved out of the object: a recorded grasp interpenetrates the object (the human's
@@ -929,16 +925,15 @@ def export_scene(spec: mujoco.MjSpec, out_dir: str) -> str:
 GRASP_TIP_RADIUS = 0.010  # m: a robot fingertip's radius, roughly (Shadow, EyeSight)
 GRASP_LIFT = 0.01  # m: the demo object has been lifted once it is this far above its start
 GRASP_APPROACH = 0.025  # m: the open hand's fingertips this far outside their grasp points before closing
-# m: the hand starts this far above its open approach pose and descends onto it in 4 frames. Until session 28 it
-# started where the transferred plan does (DexMV: fingers on the bottle's top), rose straight up and moved over to
-# 8 cm above the approach pose: 8-9 cm from the person's hand for the first 10 frames. Measured on DexMV 50:110
-# (mpc_track, sampling, MPC seeds 0 / 1 / 2; rot deg / trans cm / MPJPE mm, means; S1, S3 of 3), Shadow (pl27's
-# transfer and residual): that plan 5.9 / 0.72 / 56.3, S1 0, S3 3; starting at the approach pose itself 21.9 / 5.92
-# / 44.0, S3 1 (the bottle is dropped); 2 cm above 5.9 / 0.86 / 44.0, S1 2, S3 3; 3 cm 5.1 / 0.73 / 45.7, S1 2, S3 3;
-# 5 cm 4.8 / 0.68 / 49.9, S1 3, S3 3; EyeSight (b27's transfer) that plan 13.3 / 6.42 / 55.5, S3 1; 3 cm 8.0 / 1.73 /
-# 48.0, S3 3. Candidates that lift the bottle: 9-12 of 64 -> 18-24 (Shadow), 7-21 -> 37-48 (EyeSight)
-GRASP_HOVER = 0.03
-GRASP_FRAMES = 7  # frames the plan needs before the lift: descend 4, close 3
+# m: the hand first rises this far above its approach pose, clear of the object's top. Lower keeps it nearer the
+# person's approach, but at 0.04 none of DexMV 50:110's 64 Shadow candidates raised the bottle by mpc_track's
+# --grasp-lifted share of the demo's rise (highest 1.4 cm; at 0.08: 9 of 64, up to 31.5 cm). Tried in session 28, not
+# kept (DexMV 50:110 Shadow, sampling MPC seed 0, transfer seeds 0 / 1 / 2, MPJPE mm; this plan 57.1 / 46.6 / 56.7,
+# S3 on all three): the hand starting 3 cm above its approach pose instead, 43.7 / 78.5 / 84.0 (on seeds 1 and 2
+# only 1 of 64 candidates lifts the bottle), and starting 3 cm further out along the grasp normals, 41.4 / 42.8 /
+# 70.4 (seed 2 loses the bottle)
+GRASP_HOVER = 0.08
+GRASP_FRAMES = 11  # frames the plan needs before the lift: rise 3, move over the object >= 1, descend 4, close 3
 
 
 def demo_lift_frame(demo) -> int | None:
@@ -973,11 +968,10 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     by `start_raise` (kinematic_first: reached through the object first, then out of it), so that no other link is
     in the object or the table; the grasp is reached from the open pose (fingertips GRASP_APPROACH outside their
     points), or, where `fingers_close` is True, the open pose is the grasp with only the fingers opened, so that
-    closing it moves no root joint. Plan: the hand starts GRASP_HOVER above its open approach pose (so the target
-    simulator must start it at the plan's frame 0, TargetSim.start_at), descends to it, closes, and from the lift on
-    its root moves with the demo's object (fingers held), its motion low-passed with a Gaussian of carry_sigma
-    frames (smoothed_motion). Planning only: the object moves in simulation through contact alone. Both closings
-    share the grasp pose, reached once.
+    closing it moves no root joint. Plan: the planned hand rises straight up, moves to GRASP_HOVER above its open
+    approach pose, descends to it, closes, and from the lift on its root moves with the demo's object (fingers
+    held), its motion low-passed with a Gaussian of carry_sigma frames (smoothed_motion). Planning only: the object
+    moves in simulation through contact alone. Both closings share the grasp pose, reached once.
     Why (DexMV 50:110): the recorded grasp puts the thumb on top of the lying bottle and the fingers under it, i.e.
     inside the table it rests on; replayed in MuJoCo every hand contact is on the bottle's upper half (1.3-2.7 cm
     above its centre), pressing down with 2-27 N, and the transferred plan cannot lift it, with or without grip.
@@ -1044,8 +1038,10 @@ def synthesize_grasp(sim: TargetSim, hand, demo, q_plan: np.ndarray, touch: np.n
     def plan(q_open: np.ndarray) -> np.ndarray:
         q_hover = q_open.copy()
         q_hover[2] += GRASP_HOVER
-        keys = [(0, q_hover), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
-        out = np.empty_like(q_plan)
+        q_rise = q_plan[0].copy()  # straight up first: moving sideways or turning would drag the fingers over it
+        q_rise[2] = max(q_hover[2], q_plan[0][2] + start_raise)
+        keys = [(0, q_plan[0]), (3, q_rise), (tg - 7, q_hover), (tg - 3, q_open), (tg, q_grasp)]
+        out = q_plan.copy()
         for (t0, q0), (t1, q1) in zip(keys[:-1], keys[1:], strict=True):
             u = qt._smoothstep(np.linspace(0.0, 1.0, t1 - t0 + 1))[:, None]
             out[t0:t1 + 1] = (1 - u) * q0 + u * q1

@@ -94,8 +94,7 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     """DexMV 50:110's recorded fingers are under the lying bottle, inside the table: synthesize_grasp plans
     fingertips on the bottle's sides where the scene rests it (its frame-0 pose, not the demo's estimate at the grasp
     frame, which has drifted), reached with no other link in the bottle or the table, carried rigidly with the
-    demo's bottle motion after the lift (as recorded: carry_sigma=0), starting above its approach pose, without
-    touching the simulation."""
+    demo's bottle motion after the lift (as recorded: carry_sigma=0), without touching the simulation."""
     import torch
 
     import mpc_track as mt
@@ -113,11 +112,7 @@ def test_a_grasp_inside_the_table_is_replaced_by_one_the_scene_allows(data_dir):
     tg = info["grasp_frame"]
     assert tg == rt.demo_lift_frame(demo) - 1 and "kp_tip_thumb" in info["sites"] and len(info["sites"]) >= 2
     assert max(info["site_err_mm"]) < 2.0 and info["penetration_mm"] < 1.0, info
-    # the hand starts GRASP_HOVER above its approach pose, clear of the bottle, and descends onto it
-    np.testing.assert_allclose(plan[:tg - 6], np.repeat(plan[tg - 3:tg - 2], tg - 6, axis=0)
-                               + np.eye(len(plan[0]))[2] * rt.GRASP_HOVER)
-    sim.start_at(plan[0])
-    assert sim.start_penetration_mm[0] == 0.0
+    np.testing.assert_allclose(plan[0], q_plan[0])
     fk = qt.TorchFK(hand)
     x = fk.site_positions(torch.as_tensor(plan), list(hand.keypoint_sites)).numpy()
     pos, R = demo.object_pos, qt.quat_to_mat_np(demo.object_quat)
