@@ -298,8 +298,8 @@ def test_grasp_synthesis_replaces_the_plan_and_is_reported(hand, tmp_path, monke
     carried = info["rise_cm"] >= 0.15 * info["demo_rise_cm"]
     assert info["hold_from"] == (info["grasp_frame"] if carried else None)
     assert out["replay_max_abs_err"] <= 1e-6
-    # the evaluated simulation starts the hand where the chosen candidate's replay did, so it replays it (to ~1e-6 cm:
-    # it runs the scene exported to scene.xml, the search the scene compiled in memory)
+    # the evaluated simulation starts the hand where the chosen candidate's replay did, so it replays it (measured to
+    # 5e-6 cm: it runs the scene exported to scene.xml, the search the scene compiled in memory)
     obj_z = np.load("runs/s/result/frames.npz")["object_pos"][:, 2]
     assert 100 * (obj_z - obj_z[0]).max() == pytest.approx(info["rise_cm"], abs=1e-3)
     info = mt.main(mt.Args(run_name="a", grasp="auto", **common))["grasp_info"]  # the palm never lifts the box
