@@ -1804,8 +1804,18 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
     """Held-out `length`-frame transitions: final object translation / rotation error of the analytic quasi
     simulator alone (its identified S; and transfer.pt's S0 when given) and with the residual networks, and the
     seed's Fig. 7 shares of the predicted motion that come from the residual (rotation angle, translation, mean
-    vertex displacement) relative to the same simulator's analytic part."""
+    vertex displacement) relative to the same simulator's analytic part. The figures are also split by whether the
+    hand comes within the residual's contact_radius of the object during the transition (mean's "touching" and
+    "free"): the residual models contact, and a transition with the hand away is the object alone on the table."""
     rows = []
+    nq, radius = st.sim.nq_hand, st.corrected.residual.cfg.contact_radius
+
+    def hand_gap(s: np.ndarray) -> np.ndarray:
+        """Per frame of a trajectory, the nearest hand point's distance to the object's surface [m]."""
+        f = torch.as_tensor(s, dtype=torch.float64)
+        pts = st.fk.transform_points(f[:, :nq], st.point_body, st.point_local)
+        d, _ = st.qs.sdf_lookup(st.qs.object_frame(pts, f[:, nq:nq + 3], f[:, nq + 3:nq + 7]).reshape(-1, 3))
+        return d.reshape(pts.shape[:2]).amin(1).numpy()
     verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
     S_fit = {k: v.detach().clone() for k, v in st.qs.S().items()}
 
@@ -1821,7 +1831,9 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
             if S0 is not None:  # unchanged S (not identified, --lr-S 0) is the analytic rollout itself
                 same = all(torch.equal(S0[k], S_fit[k]) for k in S_fit)
                 models["S0"] = models["analytic"] if same else run(S0, False)
-            return [{name: tuple(a[j] for a in m) for name, m in models.items()} for j in range(len(windows))]
+            return [dict({name: tuple(a[j] for a in m) for name, m in models.items()},
+                         touching=bool(gaps[id(s)][t0:t0 + length + 1].min() < radius))
+                    for j, (s, t0) in enumerate(windows)]
         except FloatingPointError:
             return [] if len(windows) == 1 else [p for w in windows for p in predict([w])]
         finally:
@@ -1832,6 +1844,7 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
 
     windows = [(s, t0) for s in states for t0 in range(0, len(s) - length, stride)]
     with torch.no_grad():
+        gaps = {id(s): hand_gap(s) for s in states}
         predicted = predict(windows) if windows else []
         diverged = len(windows) - len(predicted)  # counted and reported, not averaged in
         for w in predicted:
@@ -1853,16 +1866,22 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
                              rot_analytic_deg=float(ra[-1]), rot_residual_deg=float(rr[-1]),
                              share_rot=angle(R_res) / max(angle(Rt), 1e-9),
                              share_trans=float(t_res.norm() / tt_.norm().clamp(min=1e-12)),
-                             share_points=p_res / max(p_tot, 1e-12), **extra))
-    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} if rows else {}
-    if rows:
-        for kind in ("trans", "rot"):
-            a, r = mean[f"{kind}_analytic_{'cm' if kind == 'trans' else 'deg'}"], \
-                mean[f"{kind}_residual_{'cm' if kind == 'trans' else 'deg'}"]
+                             share_points=p_res / max(p_tot, 1e-12), touching=w["touching"], **extra))
+
+    def averaged(part: list[dict]) -> dict:
+        mean = {k: float(np.mean([r[k] for r in part])) for k in part[0] if k != "touching"} if part else {}
+        for kind, unit in (("trans", "cm"), ("rot", "deg")) if part else ():
+            a, r = mean[f"{kind}_analytic_{unit}"], mean[f"{kind}_residual_{unit}"]
             mean[f"{kind}_error_cut"] = 1 - r / a if a > 0 else 0.0
             if S0 is not None:
-                a0 = mean[f"{kind}_analytic_S0_{'cm' if kind == 'trans' else 'deg'}"]
+                a0 = mean[f"{kind}_analytic_S0_{unit}"]
                 mean[f"{kind}_error_cut_vs_S0"] = 1 - r / a0 if a0 > 0 else 0.0
+        return mean
+
+    mean = averaged(rows)
+    for name, touching in (("touching", True), ("free", False)):
+        part = [r for r in rows if r["touching"] == touching]
+        mean[name] = dict(averaged(part), windows=len(part))
     mean["diverged_windows"] = diverged
     return {"mean": mean, "transitions": rows}
 

@@ -206,6 +206,9 @@ for path in sorted(glob.glob(f"runs/{prefix}__*/result.json")):
                      wm_trans_analytic=wm["trans_analytic_cm"], wm_trans_residual=wm["trans_residual_cm"],
                      wm_rot_analytic=wm["rot_analytic_deg"], wm_rot_residual=wm["rot_residual_deg"],
                      wm_trans_cut=wm["trans_error_cut"], wm_rot_cut=wm["rot_error_cut"],
+                     **{f"wm_{part}_{k}": wm.get(part, {}).get(f"{k}_error_cut", float("nan"))
+                        for part in ("touching", "free") for k in ("rot", "trans")},
+                     free_windows=wm.get("free", {}).get("windows", float("nan")),
                      share_rot=wm["share_rot"], share_trans=wm["share_trans"], stage3_s=t["stage3_s"],
                      collect_s=t["collect_s"], fit_residual_s=t["fit_residual_s"], fit_control_s=t["fit_control_s"],
                      optimise_controls_s=t["optimise_controls_s"], stage3_vs_3min=t["stage3_s"] / 180.0,

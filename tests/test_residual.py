@@ -348,6 +348,26 @@ def test_teacher_forcing_restarts_from_the_buffer(hand):
         torch.testing.assert_close(free_both[1][1], rt.world_model_loss(st, [(states, 5)], 4)[1][0])
 
 
+def test_world_model_figures_split_by_hand_contact(hand):
+    """The held-out figures are split into transitions where the hand comes within contact_radius of the object and
+    the rest: the pushing rollout's windows are "touching" (its hand is at the box from the start), the same rollout
+    with the hand lifted 0.5 m has only "free" ones, and the parts' window-weighted means are the overall mean."""
+    tr, st, _ = push_stage3(hand)
+    ctrls = rt.exploration(tr["ctrl"].numpy(), 1, 1.0, rt.ctrl_scale_of(st.sim.model), np.random.default_rng(0))
+    pushed = rt.collect(st.sim, ctrls)[0]
+    lifted = pushed.copy()
+    lifted[:, 2] += 0.5  # the root's z slide
+    wm = rt.evaluate_world_model(st, [pushed, lifted], 4, stride=2)
+    rows, mean = wm["transitions"], wm["mean"]
+    n = len(rows) // 2
+    assert all(r["touching"] for r in rows[:n]) and not any(r["touching"] for r in rows[n:])
+    touching, free = mean["touching"], mean["free"]
+    assert touching["windows"] == free["windows"] == n
+    for k in ("rot_analytic_deg", "trans_residual_cm"):
+        parts = touching[k] * touching["windows"] + free[k] * free["windows"]
+        assert mean[k] == pytest.approx(parts / len(rows), rel=1e-12)
+
+
 def test_residual_wrench_is_bounded(hand):
     """However large the networks' outputs, the residual force stays <= RESIDUAL_LIMIT m g (and the torque <=
     RESIDUAL_LIMIT m g 5 cm); small outputs pass unchanged."""
