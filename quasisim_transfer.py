@@ -2833,6 +2833,17 @@ class QuasiSim(torch.nn.Module):
     def S_parameters(self) -> list[torch.nn.Parameter]:
         return [self.log_mass, self.log_inertia, self.log_lin_damping, self.log_ang_damping]
 
+    def S_log(self) -> list[torch.Tensor]:
+        """The log-space parameters themselves, for resuming exactly: S() clamps the inertia and set_S(S()) rounds
+        through exp and log, and the stiff rows amplify such a change (DexMV Shadow's final row 42.3 deg resumed
+        from a set_S(S()) of row 8 as 45.9)."""
+        return [p.detach().clone() for p in self.S_parameters()]
+
+    def set_S_log(self, values: list[torch.Tensor]) -> None:
+        with torch.no_grad():
+            for p, v in zip(self.S_parameters(), values, strict=True):
+                p.copy_(v)
+
     # ---- geometry ----
     def sdf_lookup(self, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N,3) points in the mesh frame -> signed distance (N,) and outward unit normal (N,3): trilinear in the
@@ -3351,9 +3362,10 @@ def run_transfer(args: Args, demo: Demo) -> dict:
     saved = {}
     if args.resume and os.path.exists(stages_path):
         saved = torch.load(stages_path, weights_only=True)
-        if saved.get("demo_sha256") != sha or saved.get("args") != args_plain:
-            raise InputError(f"{stages_path}: made with other args or another demo window; pass --no-resume or "
-                             f"another --run-name")
+        if saved.get("demo_sha256") != sha or saved.get("args") != args_plain or \
+                any("S_log" not in e for e in saved.get("stage", {}).values()):
+            raise InputError(f"{stages_path}: made with other args, another demo window or an older version; pass "
+                             f"--no-resume or another --run-name")
     state = dict(kind="transfer-stages", version=TRANSFER_VERSION, args=args_plain, demo_sha256=sha,
                  done=list(saved.get("done", [])), stage=dict(saved.get("stage", {})), log=list(saved.get("log", [])))
     writer = SummaryWriter(run_dir)
@@ -3361,7 +3373,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
     point_row = rows[0] if rows[0]["alpha"] > 0 else None
 
     def finish(name, entry):
-        state["stage"][name] = entry
+        state["stage"][name] = dict(entry, S_log=sim.S_log())
         state["done"].append(name)
         state["log"].append(dict(stage=name, **{k: v for k, v in entry.items() if k in ("opt", "ident", "row")},
                                  metrics=entry["metrics"], S=entry["S"]))
@@ -3431,7 +3443,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
             name = prob.row_names[i]
             if name in state["done"]:
                 q = state["stage"][name]["q"].clone().requires_grad_(True)
-                sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in state["stage"][name]["S"].items()})
+                sim.set_S_log(state["stage"][name]["S_log"])
                 continue
             try:
                 entry = prob.curriculum_row(hand, fk, body, local, q, rows[i], f"stage 3 {name}", writer,
@@ -3441,7 +3453,7 @@ def run_transfer(args: Args, demo: Demo) -> dict:
                 # finished (reported), rather than losing the whole transfer
                 stopped_at = name
                 last = state["stage"][state["done"][-1]]
-                sim.set_S({k: torch.as_tensor(v, dtype=f64) for k, v in last["S"].items()})
+                sim.set_S_log(last["S_log"])
                 print(f"warning: {name} diverged ({e}); the transfer ends at {state['done'][-1]}", file=sys.stderr)
                 break
             finish(name, entry)

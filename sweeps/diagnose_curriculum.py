@@ -55,7 +55,10 @@ def load_stage(args: Args):
     hand = qt.load_hand(targs.hand)
     body, local = qt.sample_surface_points(hand, targs.num_points, seed=targs.seed)
     entry = stages["stage"][args.stage]
-    prob.sim.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in entry["S"].items()})
+    if "S_log" in entry:  # exactly the stage's S (stages.pt files made before S_log: through its values)
+        prob.sim.set_S_log(entry["S_log"])
+    else:
+        prob.sim.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in entry["S"].items()})
     return prob, hand, qt.TorchFK(hand), body, local, entry
 
 

@@ -42,6 +42,20 @@ def squeeze_hand(T, lift=0.05, depth=0.005):
     return pts[None] + up
 
 
+def test_S_log_restores_the_parameters_exactly():
+    """S_log / set_S_log (what a resumed transfer restores) give back the very parameters; S() and set_S do not
+    where identification left the principal moments outside the triangle inequality (S() clamps them) or rounding
+    through exp and log moves their last bits (DexMV Shadow's final row: 42.3 deg whole, 45.9 resumed that way)."""
+    sim, other = box_sim(), box_sim()
+    with torch.no_grad():
+        sim.log_inertia.copy_(torch.tensor([3.4e-4, 4.2e-4, 11.2e-4], dtype=torch.float64).log())
+        sim.log_mass.add_(0.123456789)
+    other.set_S_log(sim.S_log())
+    assert all(torch.equal(p, q) for p, q in zip(other.S_parameters(), sim.S_parameters(), strict=True))
+    other.set_S(sim.S())
+    assert not torch.equal(other.log_inertia, sim.log_inertia)
+
+
 def test_sdf_sphere_matches_analytic():
     s = trimesh.creation.icosphere(4, radius=0.05)
     sim = qt.QuasiSim(s.vertices, s.faces, fps=30)
@@ -369,7 +383,9 @@ def test_knot_basis_interpolates_linearly_between_knots():
 
 def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_dir):
     """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
-    keys, loadable with weights_only; a second run resumes every stage instead of redoing it."""
+    keys, loadable with weights_only; a second run resumes every stage instead of redoing it, and a run resumed from
+    a middle stage (the later ones removed from stages.pt, as after an interruption) ends exactly where the whole run
+    did (its identified S restored exactly, test_S_log_restores_the_parameters_exactly)."""
     import json
     import os
     import subprocess
@@ -379,7 +395,7 @@ def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_
     script = str(qt.__file__)
     cmd = [sys.executable, script, "--demo", str(data_dir / "dexmv_relocate_mustard"), "--frames", "60:68",
            "--hand", "eyesight", "--run-name", "t", "--curriculum", "table5", "--point-iters", "1", "--ctrl-iters", "1",
-           "--s-iters", "1", "--num-points", "150", "--human-points", "150", "--no-video"]
+           "--s-iters", "3", "--num-points", "150", "--human-points", "150", "--no-video"]
     first = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert first.returncode == 0, first.stderr[-2000:]
     line = json.loads(first.stdout.strip().splitlines()[-1])
@@ -399,6 +415,15 @@ def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_
     assert second.returncode == 0, second.stderr[-2000:]
     assert "identify S" not in second.stderr  # every stage came from stages.pt
     assert json.loads(second.stdout.strip().splitlines()[-1])["stages"] == line["stages"]
+    stages = torch.load(tmp_path / "runs/t/stages.pt", weights_only=True)
+    keep = stages["done"][:stages["done"].index("curriculum_03") + 1]
+    stages.update(done=keep, stage={k: stages["stage"][k] for k in keep},
+                  log=[e for e in stages["log"] if e["stage"] in keep])
+    torch.save(stages, tmp_path / "runs/t/stages.pt")
+    third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert third.returncode == 0, third.stderr[-2000:]
+    assert "curriculum_04 identify S" in third.stderr and "curriculum_03 identify S" not in third.stderr
+    assert json.loads(third.stdout.strip().splitlines()[-1])["stages"] == line["stages"]
     # sweeps/diagnose_curriculum.py replays a finished stage's controls: under its own row it reproduces the stage
     diag = subprocess.run([sys.executable, "-m", "sweeps.diagnose_curriculum", "--run", str(tmp_path / "runs/t"),
                            "--stage", "curriculum_03", "--rows", "0", "40000", "1e7", "--line-search",
