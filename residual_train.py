@@ -1816,6 +1816,7 @@ def evaluate_world_model(st: Stage3, states: list[np.ndarray], length: int, stri
         pts = st.fk.transform_points(f[:, :nq], st.point_body, st.point_local)
         d, _ = st.qs.sdf_lookup(st.qs.object_frame(pts, f[:, nq:nq + 3], f[:, nq + 3:nq + 7]).reshape(-1, 3))
         return d.reshape(pts.shape[:2]).amin(1).numpy()
+
     verts = torch.as_tensor(st.demo.object_vertices, dtype=torch.float64)
     S_fit = {k: v.detach().clone() for k, v in st.qs.S().items()}
 
