@@ -2834,9 +2834,9 @@ class QuasiSim(torch.nn.Module):
         return [self.log_mass, self.log_inertia, self.log_lin_damping, self.log_ang_damping]
 
     def S_log(self) -> list[torch.Tensor]:
-        """The log-space parameters themselves, for resuming exactly: S() clamps the inertia and set_S(S()) rounds
-        through exp and log, and the stiff rows amplify such a change (DexMV Shadow's final row 42.3 deg resumed
-        from a set_S(S()) of row 8 as 45.9)."""
+        """The log-space parameters themselves, for resuming exactly: S() clamps the largest principal moment, so
+        set_S(S()) moves it wherever identification left the triangle inequality, and the stiff rows amplify that
+        (DexMV Shadow 50:110, row 8's raw moment 1.26e-3 clamped to 1.11e-3: the final row 42.3 deg resumed as 45.9)."""
         return [p.detach().clone() for p in self.S_parameters()]
 
     def set_S_log(self, values: list[torch.Tensor]) -> None:

@@ -44,12 +44,11 @@ def squeeze_hand(T, lift=0.05, depth=0.005):
 
 def test_S_log_restores_the_parameters_exactly():
     """S_log / set_S_log (what a resumed transfer restores) give back the very parameters; S() and set_S do not
-    where identification left the principal moments outside the triangle inequality (S() clamps them) or rounding
-    through exp and log moves their last bits (DexMV Shadow's final row: 42.3 deg whole, 45.9 resumed that way)."""
+    where identification left the principal moments outside the triangle inequality (S() clamps the largest; DexMV
+    Shadow's final row: 42.3 deg whole, 45.9 resumed that way)."""
     sim, other = box_sim(), box_sim()
     with torch.no_grad():
         sim.log_inertia.copy_(torch.tensor([3.4e-4, 4.2e-4, 11.2e-4], dtype=torch.float64).log())
-        sim.log_mass.add_(0.123456789)
     other.set_S_log(sim.S_log())
     assert all(torch.equal(p, q) for p, q in zip(other.S_parameters(), sim.S_parameters(), strict=True))
     other.set_S(sim.S())
@@ -382,10 +381,11 @@ def test_knot_basis_interpolates_linearly_between_knots():
 
 
 def test_transfer_run_writes_a_resumable_checkpoint(tmp_path, monkeypatch, data_dir):
-    """The whole CLI on a tiny window (8 frames, 150 points, 1 iteration a stage): transfer.pt with the CONTRACT's
-    keys, loadable with weights_only; a second run resumes every stage instead of redoing it, and a run resumed from
-    a middle stage (the later ones removed from stages.pt, as after an interruption) ends exactly where the whole run
-    did (its identified S restored exactly, test_S_log_restores_the_parameters_exactly)."""
+    """The whole CLI on a tiny window (8 frames, 150 points, 1 control iteration and 3 identification steps a stage):
+    transfer.pt with the CONTRACT's keys, loadable with weights_only; a second run resumes every stage instead of
+    redoing it, and a run resumed from a middle stage (the later ones removed from stages.pt, as after an
+    interruption) ends exactly where the whole run did (its identified S restored exactly,
+    test_S_log_restores_the_parameters_exactly)."""
     import json
     import os
     import subprocess
