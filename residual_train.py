@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 import shutil
 import sys
@@ -104,8 +105,16 @@ class Args:
     # EyeSight DexMV -4 / -25, 6 / 26 -> -13 / -17, 0 / 16 %, TACO 27 / 44, 30 / 48 -> 26 / 46, 39 / 51 % (both cuts >=
     # 30 % in 3 vs 4 of 8 rows, within the figure's noise).
     fit_steps: int = 300
-    """residual-physics RAdam steps per iteration (one buffer window each; seed 256). The held-out cut grows with it up
-    to 300, not beyond at the knn default"""
+    """residual-physics RAdam steps per iteration (--fit-batch buffer windows each; seed 256)"""
+    # Measured (session 30), the 8 real-clip rows as above, mean rot / trans cut over the rows and rows with both >= 30
+    # %, seed 0: 300 steps x 1 window 27 / 30 %, 3 rows (b25); 1000 x 1 37 / 36 %, 5 rows, but stage 3 takes 2-3x as
+    # long; 300 x 2 windows 35 / 33 %, 3 rows; seed 1 (7 rows, TACO EyeSight PyBullet not run) 300 x 1 35 / 29 %, 4
+    # rows, 300 x 2 36 / 31 %, 4 rows. In-sample (trained on 21 of the 24 held-out rollouts themselves, TACO Shadow
+    # MuJoCo) the cut grows with steps: 38 / 46 % after 1,000 more, 47 / 52 % after 2,000: the fit is short of steps.
+    fit_batch: int = 2
+    """buffer windows per residual-physics step: their unit-normalised gradients are averaged, computed at the same time
+    on --threads processes (WindowGradients). At 2 on 2 cores a step takes ~1.2x one window's, and the held-out cut
+    is a few points higher on average (within the seed spread; the notes above)"""
     # Measured at 10 (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out
     # rollouts, trans / rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %,
     # +11 / +4 -> +26 / +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator);
@@ -147,7 +156,8 @@ class Args:
     it; 0 = the planned joint angles only (the quasi simulator's contact starts d_c before the surface, the target's at
     it, so a kinematic plan barely touches there; measured in CorrectedSim.grip's docstring)"""
     threads: int = 2
-    """threads for parallel MuJoCo rollouts (mujoco.rollout)"""
+    """CPU cores stage 3 uses: threads for the MuJoCo rollouts (mujoco.rollout) and processes for the world-model fit's
+    windows (--fit-batch)"""
     # The cut figures quoted elsewhere in this file were measured at 8 unless said. One row's fitted networks (transfer
     # seed 0, residual seed 0) judged on 4 more draws, rot / trans cut %, at 8 rollouts: TACO Shadow MuJoCo 27 / 35, 18
     # / 29, 20 / 31, 25 / 37 (the default draw's 34 / 38 was the luckiest), DexMV EyeSight MuJoCo 22 / 17, 9 / -7, 5 /
@@ -168,7 +178,8 @@ class Args:
     eval_length: int = 10
     """held-out transition length in frames (seed: 10-step transitions)"""
     seed_sizes: bool = False
-    """use the seed's residual network sizes (SEED_RESIDUAL) instead of --residual.*"""
+    """use the seed's residual network sizes (SEED_RESIDUAL) instead of --residual.*: ~160x the CPU time of a training
+    step (ResidualConfig's notes), so stage 3 takes hours on a CPU"""
     residual: ResidualConfig = field(default_factory=lambda: ResidualConfig())
     """residual physics networks (seed A.2)"""
     control: ControlConfig = field(default_factory=lambda: ControlConfig())
@@ -1187,10 +1198,17 @@ VEL_SCALE = 0.1
 
 @dataclass
 class ResidualConfig:
-    """Sizes of the residual networks: small by default (19k parameters; --seed-sizes gives the seed's, 2.8M), 0.25 vs
-    0.42 CPU s per 19-frame training window with the Shadow hand (the analytic quasi simulator alone 0.18 s); their
-    accuracy was not compared (budget). knn regions are cheaper than the seed's FPS (bench_residual.sh regions:
-    0.147 vs 0.207 s per window) and cut the held-out error as much or more (TACO Shadow, 2 x 300 steps: 57 / 59 %)."""
+    """Sizes of the residual networks: small by default (19k parameters; --seed-sizes gives the seed's, 2.8M). One
+    19-frame training window (forward + backward, teacher forcing every 3 frames, TACO Shadow, one core) costs 0.084
+    CPU s at the default sizes and 13.6 s at the seed's: its 500 points a side through a 1,024-wide per-point MLP are
+    ~160x the work, so stage 3's 600 fit steps would take ~2 hours on a CPU core. A middle size (point MLP 64, 128,
+    head 128, 64, 16 local / 64 global points, type 16: 72k parameters) costs 0.120 s and cut the held-out error less
+    on the 3 rows measured (seed 0, rot / trans cut %, default -> middle: DexMV Shadow MuJoCo 66 / 44 -> 60 / 45,
+    PyBullet 61 / 47 -> 55 / 32, TACO Shadow MuJoCo 28 / 38 -> 10 / 25). knn regions are cheaper than the seed's FPS
+    (0.082 vs 0.149 s per window) and cut the held-out error as much or more (TACO Shadow, 2 x 300 steps: 57 / 59 %)."""
+    # The CPU times: `bash sweeps/bench_residual.sh regions`; the middle size's cuts: residual_train.py
+    # --residual.point-hidden 64 128 --residual.head-hidden 128 64 --residual.local-points 16 --residual.global-points
+    # 64 --residual.type-dim 16 on runs/b27__CLIP__HAND/transfer.pt (session 30's note).
 
     contact_radius: float = 0.01
     """a hand point closer than this to the object surface (SDF) is a contact for the local network [m]"""
@@ -1615,11 +1633,130 @@ def normalise_grads(params: list, how: str) -> float:
     return norm
 
 
+class WindowGradients:
+    """Unit-normalised world-model gradients (and held-out losses) of buffer windows, spread over `processes`: this
+    one takes the first window of each batch, forked copies of it the others. The copies share the parameters'
+    memory, which the optimiser updates in place between batches, and write their gradients into shared buffers.
+    Why: the fit is single-threaded Python over many small ops (extra torch threads only contend), so a second core
+    is otherwise idle while it runs. The figures are the same on any number of processes (per window the same code;
+    summed in the batch's order)."""
+
+    def __init__(self, st: Stage3, buf: ReplayBuffer, params: list, reset_every: int, grad_norm: str,
+                 processes: int):
+        self.st, self.states, self.params = st, buf.states, params
+        self.reset_every, self.grad_norm = reset_every, grad_norm
+        self.size = sum(p.numel() for p in params)
+        self.conns, self.procs, self.shared = [], [], []
+        if processes > 1:
+            for p in params:
+                p.share_memory_()
+            ctx = multiprocessing.get_context("fork")  # the copies inherit the built simulator, buffer and networks
+            for _ in range(processes - 1):
+                out = torch.zeros(self.size, dtype=torch.float64).share_memory_()
+                here, there = ctx.Pipe()
+                proc = ctx.Process(target=self._serve, args=(there, out), daemon=True)
+                proc.start()
+                self.conns.append(here)
+                self.procs.append(proc)
+                self.shared.append(out)
+
+    def _flat_grad(self) -> torch.Tensor:
+        """The parameters' gradients as one vector, NaN for a parameter without one (the local network where nothing
+        touches): such a parameter is left out of the step, as a single window's backward leaves it."""
+        return torch.cat([(p.grad if p.grad is not None else torch.full_like(p, np.nan)).reshape(-1)
+                          for p in self.params])
+
+    def _window(self, job: tuple) -> tuple | None:
+        """(loss, gradient norm before normalising) of one window (trajectory, t0, frames), its gradient in the
+        parameters' .grad; None where the current networks blow the window up (FloatingPointError)."""
+        i, t0, n = job
+        try:
+            loss = world_model_loss(self.st, [(self.states[i], t0)], n, reset_every=self.reset_every)[0]
+        except FloatingPointError:
+            return None
+        if not torch.isfinite(loss):
+            return float(loss), float("nan")
+        for p in self.params:
+            p.grad = None
+        loss.backward()
+        return loss.item(), normalise_grads(self.params, self.grad_norm)
+
+    def _val(self, windows: list, length: int) -> float:
+        with torch.no_grad():
+            try:
+                return world_model_loss(self.st, windows, length)[0].item() * len(windows)
+            except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
+                return float("inf")
+
+    def _serve(self, conn, out: torch.Tensor) -> None:
+        torch.set_num_threads(1)
+        while (job := conn.recv()) is not None:
+            kind, arg = job
+            try:
+                if kind == "val":
+                    res = self._val(*arg)
+                else:
+                    res = self._window(arg)
+                    if res is not None and np.isfinite(res[0]):
+                        out.copy_(self._flat_grad())
+                conn.send(("ok", res))
+            except Exception as e:  # reported to the main process, which raises it
+                conn.send(("error", f"{type(e).__name__}: {e}"))
+
+    @staticmethod
+    def _reply(conn):
+        status, res = conn.recv()
+        if status == "error":
+            raise RuntimeError(f"world-model fit process: {res}")
+        return res
+
+    def batch(self, jobs: list) -> list:
+        """Per window of `jobs` (trajectory, t0, frames): (loss, norm, flat gradient; None where the loss is not
+        finite) or None (skipped). The first of each turn runs here, the others on the copies."""
+        def packed(res, grad):
+            return None if res is None else (*res, grad() if np.isfinite(res[0]) else None)
+
+        results, width = [], 1 + len(self.conns)
+        for k in range(0, len(jobs), width):
+            turn = jobs[k:k + width]
+            busy = list(zip(self.conns, self.shared, strict=True))[:len(turn) - 1]
+            for (conn, _), job in zip(busy, turn[1:], strict=True):
+                conn.send(("grad", job))
+            results.append(packed(self._window(turn[0]), self._flat_grad))
+            for conn, out in busy:
+                results.append(packed(self._reply(conn), out.clone))
+        return results
+
+    def val_loss(self, windows: list, length: int) -> float:
+        """Mean world-model loss over held-out windows (free rollouts), split over the processes."""
+        parts = [windows[j::1 + len(self.conns)] for j in range(1 + len(self.conns))]
+        for conn, part in zip(self.conns, parts[1:], strict=True):
+            if part:
+                conn.send(("val", (part, length)))
+        total = self._val(parts[0], length) if parts[0] else 0.0
+        for conn, part in zip(self.conns, parts[1:], strict=True):
+            if part:
+                total += self._reply(conn)
+        return total / len(windows)
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(None)
+            except OSError:  # the copy is gone already
+                pass
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.kill()
+
+
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
                     val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit",
-                    val_rollouts: int = 3) -> dict:
+                    val_rollouts: int = 3, batch: int = 1, processes: int = 1) -> dict:
     """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (world_model_loss,
-    teacher forcing every reset_every frames; gradients normalised per window, normalise_grads), with early
+    teacher forcing every reset_every frames; gradients normalised per window, normalise_grads, and averaged over
+    `batch` windows a step, computed on `processes` cores: WindowGradients), with early
     stopping: the newest val_rollouts buffer trajectories are held out (while others remain to train on) and the
     networks keep the state with the lowest loss on their val_length-frame windows (free rollouts, as the held-out
     evaluation), checked every val_every steps. Single random windows say nothing about progress (the analytic
@@ -1642,40 +1779,43 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     val = [(buf.states[i], t) for i in range(first_val, len(buf.states))
            for t in range(0, len(buf.ctrls[i]) - val_len + 1, max(1, val_len // 2))]
     params = [p for g in opt.param_groups for p in g["params"]]
-
-    def val_loss():  # mean over the held-out windows, as one batch
-        with torch.no_grad():
-            try:
-                return world_model_loss(st, val, val_len)[0].item()
-            except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
-                return float("inf")
+    grads = WindowGradients(st, buf, params, reset_every, grad_norm, min(processes, batch))
 
     def snapshot():
         return [p.detach().clone() for p in params]
 
-    first = best = val_loss()
-    best_state, best_step, losses, skipped = snapshot(), 0, [], 0
-    for k in range(steps):
-        i, t0 = train[rng.integers(len(train))]
-        n = min(length, len(buf.ctrls[i]) - t0)
-        try:
-            loss = world_model_loss(st, [(buf.states[i], t0)], n, reset_every=reset_every)[0]
-        except FloatingPointError:  # a window the current networks blow up: skipped (counted), the fit goes on
-            skipped += 1
-            continue
-        if not torch.isfinite(loss):
-            raise SimDiverged("world-model loss is not finite")
-        opt.zero_grad()
-        loss.backward()
-        writer.add_scalar("fit/grad_norm", normalise_grads(params, grad_norm), step0 + k)
-        opt.step()
-        losses.append(loss.item())
-        writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
-        if (k + 1) % val_every == 0 or k == steps - 1:
-            v = val_loss()
-            writer.add_scalar("fit/world_model_val_loss", v, step0 + k)
-            if v < best:
-                best, best_state, best_step = v, snapshot(), k + 1
+    try:
+        first = best = grads.val_loss(val, val_len)
+        best_state, best_step, losses, skipped = snapshot(), 0, [], 0
+        for k in range(steps):
+            jobs = []
+            for _ in range(batch):
+                i, t0 = train[rng.integers(len(train))]
+                jobs.append((i, t0, min(length, len(buf.ctrls[i]) - t0)))
+            done = [r for r in grads.batch(jobs) if r is not None]  # windows the networks blow up: skipped
+            skipped += batch - len(done)
+            if not done:
+                continue
+            if not all(np.isfinite(r[0]) for r in done):
+                raise SimDiverged("world-model loss is not finite")
+            flat = torch.stack([r[2] for r in done])
+            mean = flat.nan_to_num(0.0).sum(0) / len(done)  # a window without a parameter's gradient adds 0 to it
+            at = 0
+            for p in params:
+                has = not bool(flat[:, at].isnan().all())
+                p.grad = mean[at:at + p.numel()].view_as(p).clone() if has else None
+                at += p.numel()
+            writer.add_scalar("fit/grad_norm", float(np.mean([r[1] for r in done])), step0 + k)
+            opt.step()
+            losses.append(float(np.mean([r[0] for r in done])))
+            writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
+            if (k + 1) % val_every == 0 or k == steps - 1:
+                v = grads.val_loss(val, val_len)
+                writer.add_scalar("fit/world_model_val_loss", v, step0 + k)
+                if v < best:
+                    best, best_state, best_step = v, snapshot(), k + 1
+    finally:
+        grads.close()
     with torch.no_grad():
         for p, b in zip(params, best_state, strict=True):
             p.copy_(b)
@@ -1967,7 +2107,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
         t, c = clock("collect", t, c)
         fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps,
                               args.eval_length, reset_every=args.reset_every, grad_norm=args.grad_norm,
-                              val_rollouts=args.val_rollouts)
+                              val_rollouts=args.val_rollouts, batch=args.fit_batch, processes=args.threads)
         t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
         t, c = clock("fit_control", t, c)

@@ -3,8 +3,8 @@
 # MuJoCo and PyBullet: open-loop replay metrics of transfer.pt's controls before / after stage 3, world-model error
 # on held-out 10-frame transitions (analytic quasi simulator vs + residual, and the seed's Fig. 7 shares), stage-3
 # wall-clock and CPU time (the steadier figure on a shared machine) and their split; plus, side by side in one
-# process, replay-buffer collection on 1 vs 2 threads and a world-model training window (forward + backward)
-# with fps vs knn region sampling.
+# process, replay-buffer collection on 1 vs 2 threads, a world-model training window (forward + backward) with fps
+# vs knn region sampling and at three network sizes, and fit steps of 2 windows on 1 vs 2 processes.
 #
 # One job = one clip x simulator -> runs/${PREFIX}__CLIP__SIM/ (residual.pt, result.json, fig7_residual_share.png).
 #   bash sweeps/bench_residual.sh              every job in turn, then the table
@@ -12,7 +12,10 @@
 #   bash sweeps/bench_residual.sh job K        one job;   SLURM_ARRAY_TASK_ID=K bash sweeps/bench_residual.sh
 #   bash sweeps/bench_residual.sh aggregate    table -> runs/${PREFIX}_residual.{md,json}
 #   bash sweeps/bench_residual.sh threads      collection speed-up, 1 vs 2 threads
-#   bash sweeps/bench_residual.sh regions      one world-model training window, fps vs knn region sampling
+#   bash sweeps/bench_residual.sh regions      one world-model training window: fps vs knn region sampling, CPU
+#                                              time at the default, a middle and the seed's network sizes
+#                                              (ResidualConfig's notes); fit steps of 2 windows (--fit-batch 2) on
+#                                              1 vs 2 processes (WindowGradients)
 #   bash sweeps/bench_residual.sh batching     a training window (forward + backward) and the held-out check, this
 #                                              code (chunks / windows batched) vs commit $REF's (one at a time)
 # Env: HAND (default shadow), PREFIX (default bres), TRANSFER_PREFIX (default bench: reuses
@@ -72,6 +75,7 @@ regions() {
   python - "$tr/transfer.pt" <<'EOF'
 import json, sys, time
 from dataclasses import asdict, replace
+from types import SimpleNamespace
 import numpy as np
 import torch
 import quasisim_transfer as qt
@@ -101,8 +105,34 @@ for method in ("fps", "knn", "fps", "knn"):  # interleaved: the machine is share
                             reset_every=base.reset_every)[0].backward()
     wall.setdefault(method, []).append((time.perf_counter() - t) / len(windows))
 best = {m: min(v) for m, v in wall.items()}
+middle = dict(point_hidden=(64, 128), head_hidden=(128, 64), local_points=16, global_points=64, type_dim=16)
+sizes = {}
+for name, kw in (("default", {}), ("middle", middle), ("seed", rt.SEED_RESIDUAL)):
+    torch.manual_seed(0)
+    st = rt.build_stage3(tr, hand, demo, sim, replace(base, residual=replace(base.residual, **kw)))
+    timed = windows if name != "seed" else windows[:3]  # ~12 s each
+    c = time.process_time()
+    for i, t0 in timed:
+        rt.world_model_loss(st, [(states[i], t0)], base.window, reset_every=base.reset_every)[0].backward()
+    sizes[name] = dict(parameters=sum(p.numel() for p in st.corrected.residual.parameters()),
+                       cpu_s_per_window=(time.process_time() - c) / len(timed))
+buf = rt.ReplayBuffer(base.buffer_size)
+buf.add(states, ctrls)
+fit_wall = {}
+for processes in (1, 2, 1, 2):  # interleaved: the machine is shared
+    torch.manual_seed(0)
+    st = rt.build_stage3(tr, hand, demo, sim, base)
+    opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=base.lr)
+    t = time.perf_counter()
+    rt.fit_world_model(st, buf, opt, 40, base.window, np.random.default_rng(0),
+                       SimpleNamespace(add_scalar=lambda *a: None), 0, base.eval_length, reset_every=base.reset_every,
+                       val_rollouts=base.val_rollouts, batch=2, processes=processes)
+    fit_wall.setdefault(processes, []).append(time.perf_counter() - t)
+fit = {n: min(v) for n, v in fit_wall.items()}
 print(json.dumps({"windows": len(windows), "window_frames": base.window, "step_s_fps": best["fps"],
-                  "step_s_knn": best["knn"], "speedup_knn_vs_fps": best["fps"] / best["knn"]}))
+                  "step_s_knn": best["knn"], "speedup_knn_vs_fps": best["fps"] / best["knn"], "sizes": sizes,
+                  "fit_40_steps_of_2_windows_wall_s": {"1_process": fit[1], "2_processes": fit[2]},
+                  "fit_speedup_2_vs_1_processes": fit[1] / fit[2]}))
 EOF
 }
 

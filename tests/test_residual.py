@@ -448,6 +448,31 @@ def test_residual_fit_reduces_world_model_loss(hand):
     assert loss() < 0.97 * before  # measured: 6.77 -> 6.40 (25 steps: 6.70; lr 1e-1: 6.57)
 
 
+def test_fit_batch_on_two_processes_is_the_fit_on_one(hand):
+    """Two windows a step (their unit-normalised gradients averaged) give the same fit on two processes (the second
+    window on a forked copy that shares the networks' parameters) as on one, to rounding; one window a step gives
+    another fit, so the batch is used."""
+    out = {}
+    for batch, processes in ((2, 1), (2, 2), (1, 1)):
+        torch.manual_seed(0)
+        tr, st, _ = push_stage3(hand)
+        ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model),
+                               np.random.default_rng(0))[:, :8]
+        buf = rt.ReplayBuffer(30)
+        buf.add(rt.collect(st.sim, ctrls), ctrls)
+        opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-1)
+        fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0),
+                                 SimpleNamespace(add_scalar=lambda *a: None), 0, val_length=5, val_every=5,
+                                 reset_every=1, val_rollouts=2, batch=batch, processes=processes)
+        out[batch, processes] = fit, torch.cat([p.detach().reshape(-1) for p in st.corrected.residual.parameters()])
+    (one, p_one), (two, p_two), (_, p_single) = out[2, 1], out[2, 2], out[1, 1]
+    for k in ("first", "last", "train_mean"):  # measured: held-out 9.86 -> 8.45 at step 5 (one window a step: 8.54)
+        assert two[k] == pytest.approx(one[k], rel=1e-12)
+    assert two["kept_step"] == one["kept_step"] > 0 and one["last"] < 0.9 * one["first"]
+    torch.testing.assert_close(p_two, p_one, rtol=1e-10, atol=1e-12)
+    assert (p_single - p_one).abs().max() > 1e-6
+
+
 @pytest.mark.parametrize("val_rollouts", [1, 2])
 def test_residual_fit_keeps_the_state_best_on_the_held_out_trajectories(hand, val_rollouts):
     """With several buffer trajectories the newest val_rollouts are held out, and the fit leaves the networks in the
