@@ -1638,21 +1638,20 @@ class WindowGradients:
     one takes the first window of each batch, forked copies of it the others. The copies share the parameters'
     memory, which the optimiser updates in place between batches, and write their gradients into shared buffers.
     Why: the fit is single-threaded Python over many small ops (extra torch threads only contend), so a second core
-    is otherwise idle while it runs. The figures are the same on any number of processes (per window the same code;
-    summed in the batch's order)."""
+    is otherwise idle while it runs. The figures are the same on any number of processes, to rounding (per window the
+    same code; gradients summed in the batch's order)."""
 
     def __init__(self, st: Stage3, buf: ReplayBuffer, params: list, reset_every: int, grad_norm: str,
                  processes: int):
         self.st, self.states, self.params = st, buf.states, params
         self.reset_every, self.grad_norm = reset_every, grad_norm
-        self.size = sum(p.numel() for p in params)
         self.conns, self.procs, self.shared = [], [], []
         if processes > 1:
             for p in params:
                 p.share_memory_()
             ctx = multiprocessing.get_context("fork")  # the copies inherit the built simulator, buffer and networks
             for _ in range(processes - 1):
-                out = torch.zeros(self.size, dtype=torch.float64).share_memory_()
+                out = torch.zeros(sum(p.numel() for p in params), dtype=torch.float64).share_memory_()
                 here, there = ctx.Pipe()
                 proc = ctx.Process(target=self._serve, args=(there, out), daemon=True)
                 proc.start()
@@ -2207,6 +2206,8 @@ def main(args: Args) -> dict:
     if args.grad_norm not in GRAD_NORMS or args.reset_every < 0 or args.iterations < 1:
         raise qt.InputError(f"--grad-norm must be one of {GRAD_NORMS} (got {args.grad_norm!r}), --reset-every >= 0 "
                             f"(got {args.reset_every}), --iterations >= 1 (got {args.iterations})")
+    if args.fit_batch < 1 or args.threads < 1:
+        raise qt.InputError(f"--fit-batch and --threads must be >= 1, got {args.fit_batch} and {args.threads}")
     if not args.grip >= 0:
         raise qt.InputError(f"--grip must be >= 0 (times the object's weight), got {args.grip}")
     if args.eval_rollouts < 1 or args.refined_rollouts < 1:

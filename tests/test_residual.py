@@ -536,7 +536,8 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
 
 
 @pytest.mark.parametrize("bad", [dict(grad_norm="adam"), dict(reset_every=-1), dict(iterations=0),
-                                 dict(eval_rollouts=0), dict(refined_rollouts=0)])
+                                 dict(eval_rollouts=0), dict(refined_rollouts=0), dict(fit_batch=0),
+                                 dict(threads=0)])
 def test_bad_loop_args_are_input_errors(tmp_path, monkeypatch, bad):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(rt.qt.InputError, match=next(iter(bad)).replace("_", "-")):
