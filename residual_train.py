@@ -108,13 +108,15 @@ class Args:
     """residual-physics RAdam steps per iteration (--fit-batch buffer windows each; seed 256)"""
     # Measured (session 30), the 8 real-clip rows as above, mean rot / trans cut over the rows and rows with both >= 30
     # %, seed 0: 300 steps x 1 window 27 / 30 %, 3 rows (b25); 1000 x 1 37 / 36 %, 5 rows, but stage 3 takes 2-3x as
-    # long; 300 x 2 windows 35 / 33 %, 3 rows; seed 1 (7 rows, TACO EyeSight PyBullet not run) 300 x 1 35 / 29 %, 4
-    # rows, 300 x 2 36 / 31 %, 4 rows. In-sample (trained on 21 of the 24 held-out rollouts themselves, TACO Shadow
-    # MuJoCo) the cut grows with steps: 38 / 46 % after 1,000 more, 47 / 52 % after 2,000: the fit is short of steps.
-    fit_batch: int = 2
+    # long; 300 x 2 windows 34 / 37 %, 5 rows. Seed 1, the 5 rows run (DexMV Shadow MuJoCo, TACO Shadow, DexMV
+    # EyeSight): 300 x 1 34 / 27 %, 300 x 2 22 / 30 % (TACO Shadow MuJoCo 27 / 34 -> -5 / 19). So at equal wall time
+    # 2 windows a step is no reliable gain (within the seed spread), and 1 stays the default (the README's figures are
+    # its). In-sample (trained on 21 of the 24 held-out rollouts themselves, TACO Shadow MuJoCo) the cut grows with
+    # steps: 38 / 46 % after 1,000 more, 47 / 52 % after 2,000: the fit is short of steps.
+    fit_batch: int = 1
     """buffer windows per residual-physics step: their unit-normalised gradients are averaged, computed at the same time
-    on --threads processes (WindowGradients). At 2 on 2 cores a step takes ~1.2x one window's, and the held-out cut
-    is a few points higher on average (within the seed spread; the notes above)"""
+    on --threads processes (WindowGradients), so on 2 cores 2 windows a step take ~1.2x one window's time: a bigger
+    fit budget for the same wall-clock (measured against 1 in the comment above this field in residual_train.py)"""
     # Measured at 10 (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out
     # rollouts, trans / rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %,
     # +11 / +4 -> +26 / +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator);
