@@ -110,7 +110,7 @@ sizes = {}
 for name, kw in (("default", {}), ("middle", middle), ("seed", rt.SEED_RESIDUAL)):
     torch.manual_seed(0)
     st = rt.build_stage3(tr, hand, demo, sim, replace(base, residual=replace(base.residual, **kw)))
-    timed = windows if name != "seed" else windows[:3]  # ~12 s each
+    timed = windows if name != "seed" else windows[:3]  # ~14 s each
     c = time.process_time()
     for i, t0 in timed:
         rt.world_model_loss(st, [(states[i], t0)], base.window, reset_every=base.reset_every)[0].backward()
