@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing
+import multiprocessing.connection
 import os
 import shutil
 import sys
@@ -117,6 +118,10 @@ class Args:
     """buffer windows per residual-physics step: their unit-normalised gradients are averaged, computed at the same time
     on --threads processes (WindowGradients), so on 2 cores 2 windows a step take ~1.2x one window's time: a bigger
     fit budget for the same wall-clock (measured against 1 in the comment above this field in residual_train.py)"""
+    fit_staleness: int = 0
+    """residual-physics steps by which each step's windows are computed ahead, at the parameters of that earlier step
+    (delayed gradients), so that --fit-batch x (1 + this) windows run at once on the --threads processes: on 2 cores
+    1 doubles the steps per second at --fit-batch 1"""
     # Measured at 10 (chunks as long as the held-out transitions; session 17's transfer.pt files, Shadow, 8 held-out
     # rollouts, trans / rot cut at 3 -> 10): DexMV tseeds 0 / 1 / 2 +36 / +62 -> +60 / +71 %, +20 / +13 -> +19 / +35 %,
     # +11 / +4 -> +26 / +24 %, but TACO tseed 0 +38 / +34 -> -9 / +11 % (the bin tumbles in the analytic simulator);
@@ -1636,134 +1641,177 @@ def normalise_grads(params: list, how: str) -> float:
 
 
 class WindowGradients:
-    """Unit-normalised world-model gradients (and held-out losses) of buffer windows, spread over `processes`: this
-    one takes the first window of each batch, forked copies of it the others. The copies share the parameters'
-    memory, which the optimiser updates in place between batches, and write their gradients into shared buffers.
-    Why: the fit is single-threaded Python over many small ops (extra torch threads only contend), so a second core
-    is otherwise idle while it runs. The figures are the same on any number of processes, to rounding (per window the
-    same code; gradients summed in the batch's order)."""
+    """World-model jobs of the fit, each at the parameters it was submitted with: a window's unit-normalised gradient
+    ("grad": trajectory, t0, frames) or a held-out loss ("val": windows, length). With processes > 1 they run on that
+    many forked copies of this process (which inherit the built simulator, buffer and networks and load each job's
+    parameters from a shared buffer), this one only hands them out, gradients before held-out losses; with 1, here,
+    when their result is asked for. Either way a job's result depends only on its window and its parameters, so the
+    fit is the same on any number of processes, to rounding.
+    Why: the fit is single-threaded Python over many small ops (extra torch threads only contend), so without the
+    copies a second core idles while it runs, and the held-out checks (~30 % of the fit's time) need not wait for
+    the windows (nor the windows for them)."""
 
     def __init__(self, st: Stage3, buf: ReplayBuffer, params: list, reset_every: int, grad_norm: str,
                  processes: int):
         self.st, self.states, self.params = st, buf.states, params
         self.reset_every, self.grad_norm = reset_every, grad_norm
-        self.conns, self.procs, self.shared = [], [], []
-        if processes > 1:
-            for p in params:
-                p.share_memory_()
-            ctx = multiprocessing.get_context("fork")  # the copies inherit the built simulator, buffer and networks
-            for _ in range(processes - 1):
-                out = torch.zeros(sum(p.numel() for p in params), dtype=torch.float64).share_memory_()
-                here, there = ctx.Pipe()
-                proc = ctx.Process(target=self._serve, args=(there, out), daemon=True)
-                proc.start()
-                self.conns.append(here)
-                self.procs.append(proc)
-                self.shared.append(out)
+        self.size = sum(p.numel() for p in params)
+        self.jobs, self.results, self.waiting = [], {}, {"grad": [], "val": []}
+        self.workers, self.busy, self.reserve = [], {}, 0
+        ctx = multiprocessing.get_context("fork")
+        for _ in range(processes if processes > 1 else 0):
+            theta, out = (torch.zeros(self.size, dtype=torch.float64).share_memory_() for _ in range(2))
+            here, there = ctx.Pipe()
+            proc = ctx.Process(target=self._serve, args=(there, theta, out), daemon=True)
+            proc.start()
+            self.workers.append((here, proc, theta, out))
 
-    def _flat_grad(self) -> torch.Tensor:
-        """The parameters' gradients as one vector, NaN for a parameter without one (the local network where nothing
-        touches): such a parameter is left out of the step, as a single window's backward leaves it."""
-        return torch.cat([(p.grad if p.grad is not None else torch.full_like(p, np.nan)).reshape(-1)
-                          for p in self.params])
+    def _flat(self, grad: bool) -> torch.Tensor:
+        """The parameters (or their gradients) as one vector; NaN for a parameter without a gradient (the local
+        network where nothing touches): such a parameter is left out of the step, as a single window's backward
+        leaves it."""
+        return torch.cat([(p if not grad else p.grad if p.grad is not None else torch.full_like(p, np.nan))
+                          .detach().reshape(-1) for p in self.params])
+
+    def _load(self, theta: torch.Tensor) -> None:
+        with torch.no_grad():
+            at = 0
+            for p in self.params:
+                p.copy_(theta[at:at + p.numel()].view_as(p))
+                at += p.numel()
 
     def _window(self, job: tuple) -> tuple | None:
-        """(loss, gradient norm before normalising) of one window (trajectory, t0, frames), its gradient in the
-        parameters' .grad; None where the current networks blow the window up (FloatingPointError)."""
+        """(loss, gradient norm before normalising, flat gradient or None where the loss is not finite) of one window
+        (trajectory, t0, frames); None where the networks blow the window up (FloatingPointError)."""
         i, t0, n = job
         try:
             loss = world_model_loss(self.st, [(self.states[i], t0)], n, reset_every=self.reset_every)[0]
         except FloatingPointError:
             return None
         if not torch.isfinite(loss):
-            return float(loss), float("nan")
+            return float(loss), float("nan"), None
         for p in self.params:
             p.grad = None
         loss.backward()
-        return loss.item(), normalise_grads(self.params, self.grad_norm)
+        return loss.item(), normalise_grads(self.params, self.grad_norm), self._flat(grad=True)
 
     def _val(self, windows: list, length: int) -> float:
         with torch.no_grad():
             try:
-                return world_model_loss(self.st, windows, length)[0].item() * len(windows)
-            except FloatingPointError:  # networks that blow a held-out window up are never the ones kept
-                return float("inf")
+                loss = world_model_loss(self.st, windows, length)[0].item()
+            except FloatingPointError:
+                loss = float("inf")
+        return loss * len(windows) if np.isfinite(loss) else float("inf")  # such networks are never the ones kept
 
-    def _serve(self, conn, out: torch.Tensor) -> None:
+    def _run(self, kind: str, arg: tuple):
+        return self._window(arg) if kind == "grad" else self._val(*arg)
+
+    def _serve(self, conn, theta: torch.Tensor, out: torch.Tensor) -> None:
         torch.set_num_threads(1)
         while (job := conn.recv()) is not None:
-            kind, arg = job
             try:
-                if kind == "val":
-                    res = self._val(*arg)
-                else:
-                    res = self._window(arg)
-                    if res is not None and np.isfinite(res[0]):
-                        out.copy_(self._flat_grad())
+                self._load(theta)
+                res = self._run(*job)
+                if job[0] == "grad" and res is not None and res[2] is not None:
+                    out.copy_(res[2])
+                    res = (*res[:2], True)
                 conn.send(("ok", res))
             except Exception as e:  # reported to the main process, which raises it
                 conn.send(("error", f"{type(e).__name__}: {e}"))
 
-    @staticmethod
-    def _reply(conn):
+    def submit(self, kind: str, arg: tuple) -> int:
+        """Queue a job at the current parameters; returns its ticket."""
+        self.jobs.append((kind, arg, self._flat(grad=False)))
+        self.waiting[kind].append(len(self.jobs) - 1)
+        self._dispatch()
+        return len(self.jobs) - 1
+
+    def _dispatch(self) -> None:
+        """Hand waiting jobs to free copies: gradients first; a held-out loss only where that leaves enough copies
+        free for the gradient jobs the fit keeps in flight (self.reserve), since it waits for each of those."""
+        for w, (conn, _, theta, _) in enumerate(self.workers):
+            if w in self.busy:
+                continue
+            if self.waiting["grad"]:
+                ticket = self.waiting["grad"].pop(0)
+            else:
+                free = len(self.workers) - len(self.busy)
+                grads = sum(self.jobs[t][0] == "grad" for t in self.busy.values())
+                if not self.waiting["val"] or free - 1 < self.reserve - grads:
+                    continue
+                ticket = self.waiting["val"].pop(0)
+            kind, arg, params = self.jobs[ticket]
+            theta.copy_(params)
+            conn.send((kind, arg))
+            self.busy[w] = ticket
+
+    def _collect(self, w: int) -> None:
+        conn, _, _, out = self.workers[w]
         status, res = conn.recv()
         if status == "error":
             raise RuntimeError(f"world-model fit process: {res}")
-        return res
+        ticket = self.busy.pop(w)
+        if self.jobs[ticket][0] == "grad" and res is not None:
+            res = (*res[:2], out.clone() if res[2] else None)
+        self.results[ticket] = res
 
-    def batch(self, jobs: list) -> list:
-        """Per window of `jobs` (trajectory, t0, frames): (loss, norm, flat gradient; None where the loss is not
-        finite) or None (skipped). The first of each turn runs here, the others on the copies."""
-        def packed(res, grad):
-            return None if res is None else (*res, grad() if np.isfinite(res[0]) else None)
+    def result(self, ticket: int):
+        """The job's result (see _window / _val), waiting for it."""
+        while ticket not in self.results:
+            if not self.workers:
+                kind, arg, params = self.jobs[ticket]
+                self.waiting[kind].remove(ticket)
+                now = self._flat(grad=False)
+                self._load(params)
+                self.results[ticket] = self._run(kind, arg)
+                self._load(now)
+                continue
+            self._dispatch()
+            if not self.busy:  # a held-out loss waits while self.reserve copies are kept for gradients
+                raise RuntimeError(f"world-model fit: job {ticket} was asked for but cannot start")
+            ready = multiprocessing.connection.wait([self.workers[w][0] for w in self.busy])
+            for w in [w for w in self.busy if self.workers[w][0] in ready]:
+                self._collect(w)
+        self.jobs[ticket] = None  # its parameters are no longer needed
+        return self.results.pop(ticket)
 
-        results, width = [], 1 + len(self.conns)
-        for k in range(0, len(jobs), width):
-            turn = jobs[k:k + width]
-            busy = list(zip(self.conns, self.shared, strict=True))[:len(turn) - 1]
-            for (conn, _), job in zip(busy, turn[1:], strict=True):
-                conn.send(("grad", job))
-            results.append(packed(self._window(turn[0]), self._flat_grad))
-            for conn, out in busy:
-                results.append(packed(self._reply(conn), out.clone))
-        return results
-
-    def val_loss(self, windows: list, length: int) -> float:
-        """Mean world-model loss over held-out windows (free rollouts), split over the processes."""
-        parts = [windows[j::1 + len(self.conns)] for j in range(1 + len(self.conns))]
-        for conn, part in zip(self.conns, parts[1:], strict=True):
-            if part:
-                conn.send(("val", (part, length)))
-        total = self._val(parts[0], length) if parts[0] else 0.0
-        for conn, part in zip(self.conns, parts[1:], strict=True):
-            if part:
-                total += self._reply(conn)
-        return total / len(windows)
+    def val_loss(self, windows: list, length: int) -> list:
+        """Tickets of the mean held-out loss over `windows` (free rollouts), split into one job per process; sum their
+        results and divide by len(windows)."""
+        parts = max(1, len(self.workers))
+        return [self.submit("val", (windows[j::parts], length)) for j in range(parts) if windows[j::parts]]
 
     def close(self) -> None:
-        for conn in self.conns:
+        for conn, _, _, _ in self.workers:
             try:
                 conn.send(None)
             except OSError:  # the copy is gone already
                 pass
-        for proc in self.procs:
+        for _, proc, _, _ in self.workers:
             proc.join(timeout=10)
             if proc.is_alive():
                 proc.kill()
 
 
+def cpu_time() -> float:
+    """CPU seconds of this process and of its finished children (the fit's processes, WindowGradients)."""
+    t = os.times()
+    return time.process_time() + t.children_user + t.children_system
+
+
 def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int, rng, writer, step0: int,
                     val_length: int = 10, val_every: int = 25, reset_every: int = 3, grad_norm: str = "unit",
-                    val_rollouts: int = 3, batch: int = 1, processes: int = 1) -> dict:
+                    val_rollouts: int = 3, batch: int = 1, staleness: int = 0, processes: int = 1) -> dict:
     """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (world_model_loss,
     teacher forcing every reset_every frames; gradients normalised per window, normalise_grads, and averaged over
-    `batch` windows a step, computed on `processes` cores: WindowGradients), with early
-    stopping: the newest val_rollouts buffer trajectories are held out (while others remain to train on) and the
-    networks keep the state with the lowest loss on their val_length-frame windows (free rollouts, as the held-out
-    evaluation), checked every val_every steps. Single random windows say nothing about progress (the analytic
-    simulator's own loss ranges over 0..400 between windows), and the fit can make held-out transitions worse, so
-    the kept state starts as the one it was given: never worse on the held-out trajectories than before this fit.
-    Returns that held-out loss before ("first") and at the kept state ("last").
+    `batch` windows a step; each step's windows drawn, and their gradients computed, `staleness` steps before it
+    (at the parameters then), so that batch + staleness windows are in flight on `processes` cores:
+    WindowGradients), with early stopping: the newest val_rollouts buffer trajectories are held out (while others
+    remain to train on) and the networks keep the state with the lowest loss on their val_length-frame windows (free
+    rollouts, as the held-out evaluation), checked every val_every steps. Single random windows say nothing about
+    progress (the analytic simulator's own loss ranges over 0..400 between windows), and the fit can make held-out
+    transitions worse, so the kept state starts as the one it was given: never worse on the held-out trajectories
+    than before this fit. Returns that held-out loss before ("first") and at the kept state ("last").
     Why teacher forcing and unit gradients: free 19-frame rollouts have per-window gradient norms 3e-4 .. 9e5 and
     did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %); --reset-every 3 + --grad-norm unit, lr 1e-3, on
     a fixed buffer of 6 rollouts around the quickstart transfer's controls cut 3 fresh held-out rollouts' rotation
@@ -1780,47 +1828,55 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     val = [(buf.states[i], t) for i in range(first_val, len(buf.states))
            for t in range(0, len(buf.ctrls[i]) - val_len + 1, max(1, val_len // 2))]
     params = [p for g in opt.param_groups for p in g["params"]]
-    grads = WindowGradients(st, buf, params, reset_every, grad_norm, min(processes, batch))
+    jobs = WindowGradients(st, buf, params, reset_every, grad_norm, processes)
+    drawn = 0
 
-    def snapshot():
-        return [p.detach().clone() for p in params]
+    def draw(upto: int) -> list:
+        nonlocal drawn
+        tickets = []
+        for _ in range(max(0, min(upto, steps * batch) - drawn)):
+            i, t0 = train[rng.integers(len(train))]
+            tickets.append(jobs.submit("grad", (i, t0, min(length, len(buf.ctrls[i]) - t0))))
+        drawn += len(tickets)
+        return tickets
 
     try:
-        first = best = grads.val_loss(val, val_len)
-        best_state, best_step, losses, skipped = snapshot(), 0, [], 0
+        jobs.reserve = min(batch * (1 + staleness), steps * batch)
+        checks = [(0, jobs.val_loss(val, val_len), [p.detach().clone() for p in params])]
+        ahead, losses, skipped = draw(batch * (1 + staleness)), [], 0
         for k in range(steps):
-            jobs = []
-            for _ in range(batch):
-                i, t0 = train[rng.integers(len(train))]
-                jobs.append((i, t0, min(length, len(buf.ctrls[i]) - t0)))
-            done = [r for r in grads.batch(jobs) if r is not None]  # windows the networks blow up: skipped
+            done = [r for r in (jobs.result(t) for t in ahead[:batch]) if r is not None]  # None: the networks blow
+            ahead = ahead[batch:]                                                          # the window up, skipped
             skipped += batch - len(done)
-            if not done:
-                continue
-            if not all(np.isfinite(r[0]) for r in done):
-                raise SimDiverged("world-model loss is not finite")
-            flat = torch.stack([r[2] for r in done])
-            mean = flat.nan_to_num(0.0).sum(0) / len(done)  # a window without a parameter's gradient adds 0 to it
-            at = 0
-            for p in params:
-                has = not bool(flat[:, at].isnan().all())
-                p.grad = mean[at:at + p.numel()].view_as(p).clone() if has else None
-                at += p.numel()
-            writer.add_scalar("fit/grad_norm", float(np.mean([r[1] for r in done])), step0 + k)
-            opt.step()
-            losses.append(float(np.mean([r[0] for r in done])))
-            writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
+            if done:
+                if not all(np.isfinite(r[0]) for r in done):
+                    raise SimDiverged("world-model loss is not finite")
+                flat = torch.stack([r[2] for r in done])
+                mean = flat.nan_to_num(0.0).sum(0) / len(done)  # a window without a parameter's gradient adds 0 to it
+                at = 0
+                for p in params:
+                    has = not bool(flat[:, at].isnan().all())
+                    p.grad = mean[at:at + p.numel()].view_as(p).clone() if has else None
+                    at += p.numel()
+                writer.add_scalar("fit/grad_norm", float(np.mean([r[1] for r in done])), step0 + k)
+                opt.step()
+                losses.append(float(np.mean([r[0] for r in done])))
+                writer.add_scalar("fit/world_model_loss", losses[-1], step0 + k)
+            ahead += draw(drawn + batch)
             if (k + 1) % val_every == 0 or k == steps - 1:
-                v = grads.val_loss(val, val_len)
-                writer.add_scalar("fit/world_model_val_loss", v, step0 + k)
-                if v < best:
-                    best, best_state, best_step = v, snapshot(), k + 1
+                checks.append((k + 1, jobs.val_loss(val, val_len), [p.detach().clone() for p in params]))
+        jobs.reserve = 0
+        held_out = [(k, sum(jobs.result(t) for t in tickets) / len(val), state)
+                    for k, tickets, state in checks]
     finally:
-        grads.close()
+        jobs.close()
+    for k, v, _ in held_out[1:]:
+        writer.add_scalar("fit/world_model_val_loss", v, step0 + k - 1)
+    best_step, best, best_state = min(held_out, key=lambda c: (c[1], c[0]))
     with torch.no_grad():
         for p, b in zip(params, best_state, strict=True):
             p.copy_(b)
-    return {"first": first, "last": best, "kept_step": best_step, "skipped_windows": skipped,
+    return {"first": held_out[0][1], "last": best, "kept_step": best_step, "skipped_windows": skipped,
             "train_mean": float(np.mean(losses)) if losses else float("nan")}
 
 
@@ -2085,10 +2141,10 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     timing = dict(collect_s=0.0, fit_residual_s=0.0, fit_control_s=0.0, optimise_controls_s=0.0)
     cpu = dict(collect_cpu_s=0.0, fit_residual_cpu_s=0.0, fit_control_cpu_s=0.0, optimise_controls_cpu_s=0.0)
 
-    def clock(name, t, c):  # wall and this process's CPU time (the machine is shared: CPU time is the steadier)
+    def clock(name, t, c):  # wall and CPU time (the machine is shared: CPU time is the steadier)
         timing[name + "_s"] += time.perf_counter() - t
-        cpu[name + "_cpu_s"] += time.process_time() - c
-        return time.perf_counter(), time.process_time()
+        cpu[name + "_cpu_s"] += cpu_time() - c
+        return time.perf_counter(), cpu_time()
 
     history, best = [], dict(score=float("inf"))
     obj_pos = torch.as_tensor(st.demo.object_pos, dtype=torch.float64)
@@ -2096,7 +2152,7 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
     for it in range(args.iterations):
         with torch.no_grad():
             ctrl = target_ctrl(st, qt.project_qpos(st.hand, q_plan), obj_pos, obj_quat).numpy()
-        t, c = time.perf_counter(), time.process_time()
+        t, c = time.perf_counter(), cpu_time()
         ctrls = exploration(ctrl, args.rollouts_per_iter, args.explore_std, scale, rng)
         states = collect(sim, ctrls, args.threads)
         buf.add(states, ctrls)
@@ -2108,7 +2164,8 @@ def run_stage3(st: Stage3, args: Args, writer, log=print) -> dict:
         t, c = clock("collect", t, c)
         fit = fit_world_model(st, buf, opt_res, args.fit_steps, args.window, rng, writer, it * args.fit_steps,
                               args.eval_length, reset_every=args.reset_every, grad_norm=args.grad_norm,
-                              val_rollouts=args.val_rollouts, batch=args.fit_batch, processes=args.threads)
+                              val_rollouts=args.val_rollouts, batch=args.fit_batch, staleness=args.fit_staleness,
+                              processes=args.threads)
         t, c = clock("fit_residual", t, c)
         fitc = fit_control(st, buf, opt_ct, args.ct_steps, args.ct_batch, rng, writer, it * args.ct_steps)
         t, c = clock("fit_control", t, c)
@@ -2208,8 +2265,9 @@ def main(args: Args) -> dict:
     if args.grad_norm not in GRAD_NORMS or args.reset_every < 0 or args.iterations < 1:
         raise qt.InputError(f"--grad-norm must be one of {GRAD_NORMS} (got {args.grad_norm!r}), --reset-every >= 0 "
                             f"(got {args.reset_every}), --iterations >= 1 (got {args.iterations})")
-    if args.fit_batch < 1 or args.threads < 1:
-        raise qt.InputError(f"--fit-batch and --threads must be >= 1, got {args.fit_batch} and {args.threads}")
+    if args.fit_batch < 1 or args.threads < 1 or args.fit_staleness < 0:
+        raise qt.InputError(f"--fit-batch and --threads must be >= 1 and --fit-staleness >= 0, got {args.fit_batch}, "
+                            f"{args.threads} and {args.fit_staleness}")
     if not args.grip >= 0:
         raise qt.InputError(f"--grip must be >= 0 (times the object's weight), got {args.grip}")
     if args.eval_rollouts < 1 or args.refined_rollouts < 1:
@@ -2238,9 +2296,9 @@ def main(args: Args) -> dict:
     print(json.dumps({"before": before}), flush=True)
     st = build_stage3(transfer, hand, demo, sim, args)
     S0 = {k: v.detach().clone() for k, v in st.qs.S().items()}
-    t, c = time.perf_counter(), time.process_time()
+    t, c = time.perf_counter(), cpu_time()
     res = run_stage3(st, args, writer)
-    stage3_s, stage3_cpu_s = time.perf_counter() - t, time.process_time() - c
+    stage3_s, stage3_cpu_s = time.perf_counter() - t, cpu_time() - c
     after = replay_metrics(sim, demo, hand, res["ctrl"])
     # Held-out world-model figures on two sets of fresh target rollouts: around the controls the last iteration
     # sampled (the buffer's distribution, fresh noise; its clean copy is in the buffer, so left out), and around the

@@ -4,7 +4,8 @@
 # on held-out 10-frame transitions (analytic quasi simulator vs + residual, and the seed's Fig. 7 shares), stage-3
 # wall-clock and CPU time (the steadier figure on a shared machine) and their split; plus, side by side in one
 # process, replay-buffer collection on 1 vs 2 threads, a world-model training window (forward + backward) with fps
-# vs knn region sampling and at three network sizes, and fit steps of 2 windows on 1 vs 2 processes.
+# vs knn region sampling and at three network sizes, and 50 fit steps (2 held-out checks) on 1 vs 2 processes,
+# with 1 or 2 windows a step and delayed gradients (--fit-staleness 1).
 #
 # One job = one clip x simulator -> runs/${PREFIX}__CLIP__SIM/ (residual.pt, result.json, fig7_residual_share.png).
 #   bash sweeps/bench_residual.sh              every job in turn, then the table
@@ -14,8 +15,9 @@
 #   bash sweeps/bench_residual.sh threads      collection speed-up, 1 vs 2 threads
 #   bash sweeps/bench_residual.sh regions      one world-model training window: fps vs knn region sampling, CPU
 #                                              time at the default, a middle and the seed's network sizes
-#                                              (ResidualConfig's notes); fit steps of 2 windows (--fit-batch 2) on
-#                                              1 vs 2 processes (WindowGradients)
+#                                              (ResidualConfig's notes); 50 fit steps on 1 vs 2 processes
+#                                              (WindowGradients): 1 window a step, 2 (--fit-batch 2), 1 with
+#                                              --fit-staleness 1
 #   bash sweeps/bench_residual.sh batching     a training window (forward + backward) and the held-out check, this
 #                                              code (chunks / windows batched) vs commit $REF's (one at a time)
 # Env: HAND (default shadow), PREFIX (default bres), TRANSFER_PREFIX (default bench: reuses
@@ -118,21 +120,24 @@ for name, kw in (("default", {}), ("middle", middle), ("seed", rt.SEED_RESIDUAL)
                        cpu_s_per_window=(time.process_time() - c) / len(timed))
 buf = rt.ReplayBuffer(base.buffer_size)
 buf.add(states, ctrls)
+fits = {"1_window_1_process": (1, 0, 1), "1_window_2_processes": (1, 0, 2), "2_windows_2_processes": (2, 0, 2),
+        "1_window_staleness_1_2_processes": (1, 1, 2)}
 fit_wall = {}
-for processes in (1, 2, 1, 2):  # interleaved: the machine is shared
+for name in [*fits, *fits]:  # interleaved: the machine is shared
+    batch, staleness, processes = fits[name]
     torch.manual_seed(0)
     st = rt.build_stage3(tr, hand, demo, sim, base)
     opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=base.lr)
     t = time.perf_counter()
-    rt.fit_world_model(st, buf, opt, 40, base.window, np.random.default_rng(0),
+    rt.fit_world_model(st, buf, opt, 50, base.window, np.random.default_rng(0),
                        SimpleNamespace(add_scalar=lambda *a: None), 0, base.eval_length, reset_every=base.reset_every,
-                       val_rollouts=base.val_rollouts, batch=2, processes=processes)
-    fit_wall.setdefault(processes, []).append(time.perf_counter() - t)
+                       val_rollouts=base.val_rollouts, batch=batch, staleness=staleness, processes=processes)
+    fit_wall.setdefault(name, []).append(time.perf_counter() - t)
 fit = {n: min(v) for n, v in fit_wall.items()}
 print(json.dumps({"windows": len(windows), "window_frames": base.window, "step_s_fps": best["fps"],
                   "step_s_knn": best["knn"], "speedup_knn_vs_fps": best["fps"] / best["knn"], "sizes": sizes,
-                  "fit_40_steps_of_2_windows_wall_s": {"1_process": fit[1], "2_processes": fit[2]},
-                  "fit_speedup_2_vs_1_processes": fit[1] / fit[2]}))
+                  "fit_50_steps_wall_s": fit,
+                  "fit_steps_per_s_vs_1_window_1_process": {n: fit["1_window_1_process"] / v for n, v in fit.items()}}))
 EOF
 }
 

@@ -448,12 +448,13 @@ def test_residual_fit_reduces_world_model_loss(hand):
     assert loss() < 0.97 * before  # measured: 6.77 -> 6.40 (25 steps: 6.70; lr 1e-1: 6.57)
 
 
-def test_fit_batch_on_two_processes_is_the_fit_on_one(hand):
-    """Two windows a step (their unit-normalised gradients averaged) give the same fit on two processes (the second
-    window on a forked copy that shares the networks' parameters) as on one, to rounding; one window a step gives
-    another fit, so the batch is used."""
+def test_fit_on_two_processes_is_the_fit_on_one(hand):
+    """Two windows a step (their unit-normalised gradients averaged), and one window a step computed one step ahead
+    (--fit-staleness 1), give the same fit on two processes (each job on a forked copy that loads the parameters it
+    was submitted with) as on one, to rounding; the batch and the staleness each give another fit, so both are
+    used."""
     out = {}
-    for batch, processes in ((2, 1), (2, 2), (1, 1)):
+    for batch, staleness, processes in ((2, 0, 1), (2, 0, 2), (1, 0, 1), (1, 0, 2), (1, 1, 1), (1, 1, 2)):
         torch.manual_seed(0)
         tr, st, _ = push_stage3(hand)
         ctrls = rt.exploration(tr["ctrl"].numpy(), 3, 1.0, rt.ctrl_scale_of(st.sim.model),
@@ -463,14 +464,17 @@ def test_fit_batch_on_two_processes_is_the_fit_on_one(hand):
         opt = torch.optim.RAdam(st.corrected.residual.parameters(), lr=1e-1)
         fit = rt.fit_world_model(st, buf, opt, 20, 5, np.random.default_rng(0),
                                  SimpleNamespace(add_scalar=lambda *a: None), 0, val_length=5, val_every=5,
-                                 reset_every=1, val_rollouts=2, batch=batch, processes=processes)
-        out[batch, processes] = fit, torch.cat([p.detach().reshape(-1) for p in st.corrected.residual.parameters()])
-    (one, p_one), (two, p_two), (_, p_single) = out[2, 1], out[2, 2], out[1, 1]
-    for k in ("first", "last", "train_mean"):  # measured: held-out 9.86 -> 8.45 at step 5 (one window a step: 8.54)
-        assert two[k] == pytest.approx(one[k], rel=1e-12)
-    assert two["kept_step"] == one["kept_step"] > 0 and one["last"] < 0.9 * one["first"]
-    torch.testing.assert_close(p_two, p_one, rtol=1e-10, atol=1e-12)
-    assert (p_single - p_one).abs().max() > 1e-6
+                                 reset_every=1, val_rollouts=2, batch=batch, staleness=staleness, processes=processes)
+        out[batch, staleness, processes] = fit, torch.cat([p.detach().reshape(-1)
+                                                            for p in st.corrected.residual.parameters()])
+    for setting in ((2, 0), (1, 0), (1, 1)):  # measured, held-out loss first -> kept: 9.86 -> 8.45 at step 5 (2, 0),
+        (one, p_one), (two, p_two) = out[(*setting, 1)], out[(*setting, 2)]  # 8.54 at 5 (1, 0), 8.50 at 20 (1, 1)
+        for k in ("first", "last", "train_mean"):
+            assert two[k] == pytest.approx(one[k], rel=1e-12)
+        assert two["kept_step"] == one["kept_step"] > 0 and one["last"] < 0.9 * one["first"]
+        torch.testing.assert_close(p_two, p_one, rtol=1e-10, atol=1e-12)
+    assert (out[1, 0, 1][1] - out[2, 0, 1][1]).abs().max() > 1e-6
+    assert (out[1, 1, 1][1] - out[1, 0, 1][1]).abs().max() > 1e-6
 
 
 @pytest.mark.parametrize("val_rollouts", [1, 2])
@@ -537,7 +541,7 @@ def test_cli_writes_checkpoint_that_loads_weights_only(hand, tmp_path, monkeypat
 
 @pytest.mark.parametrize("bad", [dict(grad_norm="adam"), dict(reset_every=-1), dict(iterations=0),
                                  dict(eval_rollouts=0), dict(refined_rollouts=0), dict(fit_batch=0),
-                                 dict(threads=0)])
+                                 dict(fit_staleness=-1), dict(threads=0)])
 def test_bad_loop_args_are_input_errors(tmp_path, monkeypatch, bad):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(rt.qt.InputError, match=next(iter(bad)).replace("_", "-")):
