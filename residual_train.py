@@ -1847,8 +1847,9 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
         checks = [(0, jobs.val_loss(val, val_len), [p.detach().clone() for p in params])]
         ahead, losses, skipped = draw(batch * (1 + staleness)), [], 0
         for k in range(steps):
-            done = [r for r in (jobs.result(t) for t in ahead[:batch]) if r is not None]  # None: the networks blow
-            ahead = ahead[batch:]                                                          # the window up, skipped
+            # a window the networks blow up (None) is skipped
+            done = [r for r in (jobs.result(t) for t in ahead[:batch]) if r is not None]
+            ahead = ahead[batch:]
             skipped += batch - len(done)
             if done:
                 if not all(np.isfinite(r[0]) for r in done):
