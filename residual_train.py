@@ -105,21 +105,23 @@ class Args:
     # cut, 300 -> 500: Shadow DexMV 62 / 36, 63 / 49 -> 68 / 34, 55 / 30 %, TACO 34 / 38, 27 / 30 -> 33 / 42, 23 / 22 %;
     # EyeSight DexMV -4 / -25, 6 / 26 -> -13 / -17, 0 / 16 %, TACO 27 / 44, 30 / 48 -> 26 / 46, 39 / 51 % (both cuts >=
     # 30 % in 3 vs 4 of 8 rows, within the figure's noise).
-    fit_steps: int = 600
+    fit_steps: int = 300
     """residual-physics RAdam steps per iteration (--fit-batch buffer windows each; seed 256)"""
     # Measured (sessions 30-31), the 8 real-clip rows as above, mean rot / trans cut over the rows and rows with both
-    # >= 30 %, seed 0: 300 steps x 1 window 27 / 30 %, 3 rows (b25, the default before session 31); 1000 x 1 37 / 36
-    # %, 5 rows, but stage 3 takes 2-3x as long; 300 x 2 windows 34 / 37 %, 5 rows (seed 1 on 5 of the rows: 22 / 30
-    # against 300 x 1's 34 / 27 %); 600 x 1 with --fit-staleness 1 (the default) 38 / 36 %, 4 rows, and on seed 1 40 /
-    # 35 %, 5 rows, against 300 x 1's 36 / 32 %, 4 rows: the one setting measured that is better on both seeds. Its
-    # cost, TACO Shadow MuJoCo alone on 2 cores: stage 3 128 s (fit 98 s) against 88 s (61 s) for 300 x 1 (session
-    # 31's note). In-sample (trained on 21 of the 24 held-out rollouts themselves, TACO Shadow MuJoCo) the cut grows
-    # with steps: 38 / 46 % after 1,000 more, 47 / 52 % after 2,000: the fit is short of steps.
+    # >= 30 %, seed 0: 300 steps x 1 window 27 / 30 %, 3 rows (b25); 1000 x 1 37 / 36 %, 5 rows, but stage 3 takes 2-3x
+    # as long; 300 x 2 windows 34 / 37 %, 5 rows (seed 1 on 5 of the rows: 22 / 30 against 300 x 1's 34 / 27 %); 600 x 1
+    # with --fit-staleness 1 38 / 36 %, 4 rows, and on seed 1 40 / 35 %, 5 rows, against 300 x 1's 36 / 32 %, 4 rows
+    # (stage 3, TACO Shadow MuJoCo alone on 2 cores, 128 vs 88 s). That better world model did not carry downstream:
+    # DexMV Shadow MuJoCo, residual + sampling MPC (quickstart.sh's commands) on transfer seeds 0 / 1 / 2, 600 x 1
+    # staleness 1: 4.71 / 0.57 S1, 15.2 / 1.50 and 19.2 / 21.6 (no S3), against 300 x 1's 5.39 / 0.82, 9.82 / 0.87 and
+    # 8.82 / 1.22 deg / cm, S3 on all three. So 300 x 1 stays the default (session 31's note). In-sample (trained on 21
+    # of the 24 held-out rollouts themselves, TACO Shadow MuJoCo) the cut grows with steps: 38 / 46 % after 1,000 more,
+    # 47 / 52 % after 2,000: the fit is short of steps.
     fit_batch: int = 1
     """buffer windows per residual-physics step: their unit-normalised gradients are averaged, computed at the same time
     on --threads processes (WindowGradients), so on 2 cores 2 windows a step take ~1.2x one window's time: a bigger
     fit budget for the same wall-clock (measured against 1 in the comment above this field in residual_train.py)"""
-    fit_staleness: int = 1
+    fit_staleness: int = 0
     """residual-physics steps by which each step's windows are computed ahead, at the parameters of that earlier step
     (delayed gradients), so that --fit-batch x (1 + this) windows run at once on the --threads processes; 0 = every
     window at the current parameters. Measured at --fit-batch 1 (bench_residual.sh regions): on 2 cores 1 gives 1.73x
@@ -1210,7 +1212,7 @@ class ResidualConfig:
     """Sizes of the residual networks: small by default (19k parameters; --seed-sizes gives the seed's, 2.8M). One
     19-frame training window (forward + backward, teacher forcing every 3 frames, TACO Shadow, one core) costs 0.084
     CPU s at the default sizes and 13.6 s at the seed's: its 500 points a side through a 1,024-wide per-point MLP are
-    ~160x the work, so stage 3's 1,200 fit steps would take ~4.5 hours on a CPU core. A middle size (point MLP 64, 128,
+    ~160x the work, so stage 3's 600 fit steps would take ~2 hours on a CPU core. A middle size (point MLP 64, 128,
     head 128, 64, 16 local / 64 global points, type 16: 72k parameters) costs 0.120 s and cut the held-out error less
     on the 3 rows measured (seed 0, rot / trans cut %, default -> middle: DexMV Shadow MuJoCo 66 / 44 -> 60 / 45,
     PyBullet 61 / 47 -> 55 / 32, TACO Shadow MuJoCo 28 / 38 -> 10 / 25). knn regions are cheaper than the seed's FPS
@@ -1818,7 +1820,7 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     did not learn (seed lr 1e-4: no change; 3e-3: -14 .. -20 %); --reset-every 3 + --grad-norm unit, lr 1e-3, on
     a fixed buffer of 6 rollouts around the quickstart transfer's controls cut 3 fresh held-out rollouts' rotation
     error 38.4 -> 12.2 deg and translation 3.22 -> 0.81 cm in 300 steps (clip instead of unit, 100 steps: -6 % /
-    -31 %). In the full loop the cut is a matter of steps and lr: at 2 x 300 knn steps, lr 3e-3 (the defaults then) TACO
+    -31 %). In the full loop the cut is a matter of steps and lr: at 2 x 300 knn steps, lr 3e-3 (the defaults) TACO
     Shadow 38 / 46 %, TACO EyeSight 35 / 38 %, DexMV Shadow 30 / 31 % (lr 1e-3: 26 / 9 %), DexMV EyeSight 22 / 12 %,
     against 12 / 7, 20 / -6, 15 / 15 and -1 / 1 % at 2 x 100 FPS steps, lr 1e-3. The residual wrench is bounded
     (soft_limit, RESIDUAL_LIMIT m g): unbounded, the control optimisation's rollout diverged. Identifying S at the
