@@ -1659,12 +1659,12 @@ class WindowGradients:
                  processes: int):
         self.st, self.states, self.params = st, buf.states, params
         self.reset_every, self.grad_norm = reset_every, grad_norm
-        self.size = sum(p.numel() for p in params)
         self.jobs, self.results, self.waiting = [], {}, {"grad": [], "val": []}
         self.workers, self.busy, self.reserve = [], {}, 0
+        size = sum(p.numel() for p in params)
         ctx = multiprocessing.get_context("fork")
         for _ in range(processes if processes > 1 else 0):
-            theta, out = (torch.zeros(self.size, dtype=torch.float64).share_memory_() for _ in range(2))
+            theta, out = (torch.zeros(size, dtype=torch.float64).share_memory_() for _ in range(2))
             here, there = ctx.Pipe()
             proc = ctx.Process(target=self._serve, args=(there, theta, out), daemon=True)
             proc.start()
@@ -1809,7 +1809,7 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
     """RAdam on the residual networks (and S) so the quasi simulator tracks random buffer windows (world_model_loss,
     teacher forcing every reset_every frames; gradients normalised per window, normalise_grads, and averaged over
     `batch` windows a step; each step's windows drawn, and their gradients computed, `staleness` steps before it
-    (at the parameters then), so that batch + staleness windows are in flight on `processes` cores:
+    (at the parameters then), so that batch x (1 + staleness) windows are in flight on `processes` cores:
     WindowGradients), with early stopping: the newest val_rollouts buffer trajectories are held out (while others
     remain to train on) and the networks keep the state with the lowest loss on their val_length-frame windows (free
     rollouts, as the held-out evaluation), checked every val_every steps. Single random windows say nothing about
@@ -1845,9 +1845,9 @@ def fit_world_model(st: Stage3, buf: ReplayBuffer, opt, steps: int, length: int,
         return tickets
 
     try:
-        jobs.reserve = min(batch * (1 + staleness), steps * batch)
-        checks = [(0, jobs.val_loss(val, val_len), [p.detach().clone() for p in params])]
         ahead, losses, skipped = draw(batch * (1 + staleness)), [], 0
+        jobs.reserve = len(ahead)
+        checks = [(0, jobs.val_loss(val, val_len), [p.detach().clone() for p in params])]
         for k in range(steps):
             # a window the networks blow up (None) is skipped
             done = [r for r in (jobs.result(t) for t in ahead[:batch]) if r is not None]
