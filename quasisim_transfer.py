@@ -2048,8 +2048,7 @@ def compute_metrics(demo: Demo, object_pos=None, object_quat=None, robot_keypoin
 # stiffness, contact reaction on the point neglected). Contact: per point, active when sdf < d_c, normal spring-damper
 # and a tangential spring on the displacement since contact began, Coulomb-limited (tanh);
 # the on/off switch is a softplus of width contact_smoothing for the hand (gradients reach points just outside
-# d_c) and 10 um for the table (a wider one would float the object on the force's tail), cut to exactly 0 beyond 20
-# widths (what lets a rollout cull far points without changing its result). Each point carries 1/P of
+# d_c) and 10 um for the table (a wider one would float the object on the force's tail). Each point carries 1/P of
 # the stiffness: k_n, k_d, k_f are whole-hand values (the stiffness if every point were in contact), so a row means
 # the same for 200 or 2,000 points. The object is integrated linearly implicitly (Baraff-Witkin: contact stiffness and
 # damping enter a 6x6 solve per substep), which is what keeps k_n = 4e6 stable at a few substeps per 30 fps frame.
@@ -2512,12 +2511,9 @@ def _substep(c: Contacts, x, q, vw, s, sig, hand, vo, S: tuple, wrench) -> tuple
                 u[a, i] = c.up[a, j]
             dist = r[2, i] + (x[2] - c.table_z) if c.has_table else c.far[j]
         bpen[i] = c.bdc[i] - c.beta[i] * dist
-        if bpen[i] < -20.0:  # beyond the culling margin: exactly no contact, so culled and full rollouts are equal
-            ez[i], sp[i], act[i] = 0.0, 0.0, 0.0
-        else:
-            ez[i] = np.exp(min(bpen[i], 20.0))
-            sp[i] = (bpen[i] if bpen[i] > 20 else np.log1p(ez[i])) / c.beta[i]  # torch's softplus threshold
-            act[i] = 1.0 / (1.0 + np.exp(-bpen[i]))
+        ez[i] = np.exp(min(bpen[i], 20.0))
+        sp[i] = (bpen[i] if bpen[i] > 20 else np.log1p(ez[i])) / c.beta[i]  # torch's softplus threshold, as before
+        act[i] = 1.0 / (1.0 + np.exp(-bpen[i]))
         b, cc = _contact_force(c, i, r, u, s, sig, vo, sp, act, z, f0, uj)[4:]
         r0, r1, r2 = r[0, i], r[1, i], r[2, i]
         for a in range(6):
@@ -2946,8 +2942,7 @@ class QuasiSim(torch.nn.Module):
         wrench_fn(t, state, members) -> (len(members), 6): another one, computed (differentiably) from frame t's
         states x (A, 3), q (A, 4), vw (A, 6) of the batch members (indices) still running, added to their wrench[t].
         cull: only hand points within d_c + 20 smoothing widths of the object, and hull points within 1 cm of the
-        table, enter the pass that counts (the kernel gives a point beyond 20 widths exactly no force, so the result is
-        the full rollout's, whichever points were kept), per
+        table, enter the pass that counts (the others' forces are < k e^-20, i.e. the result is the same), per
         batch member: chosen along `guess` (pos, quat trajectories shaped like the output), else the previous
         culled rollout's trajectory, else a full no-grad pass, CULL_SLACK to spare; then checked on this rollout's,
         and the members that missed a point redone with more. Without a guess it runs only with autograd on (a

@@ -1925,6 +1925,11 @@ def optimise_controls(st: Stage3, q_plan: torch.nn.Parameter, opt, steps: int, a
     with torch.no_grad():
         kp0 = st.fk.site_positions(st.q_init, st.hand.keypoint_sites)
     losses, best = [], None
+    # The quasi simulator culls contacts along its last rollout of the same shape (QuasiSim.rollout), so a rollout's
+    # figures depend a little on the rollouts before it. Each call starts afresh: otherwise whether the world-model fit
+    # ran in this process (--threads 1) or in its copies would change the plan (measured: DexMV Shadow MuJoCo, open-loop
+    # replay after stage 3 15.27 vs 15.04 deg, and the MPC after it)
+    st.qs._guess = None
     for k in range(steps):
         q = qt.project_qpos(st.hand, q_plan)
         pts = st.fk.transform_points(q, st.point_body, st.point_local)
