@@ -126,6 +126,10 @@ class Args:
     plan then grips a fatter object and did worse in MuJoCo, so 0 is the default"""
     object_density: float = 400.0
     """kg/m^3 on the object's convex-hull volume: the initial mass of S (identified afterwards)"""
+    # Measured at 3000 (Shadow, transfer seed 0, final row rot deg / trans cm, 1000 -> 3000): DexMV 50:110 42.3 / 4.32
+    # -> 19.4 / 17.95 (the bottle lost from row 6 on, at frame 28, where 1000 points hold it to frame 44), TACO 20:80
+    # 31.4 / 10.85 -> 32.5 / 11.54: row 7 holds the bin to the last frame (9.1 deg / 1.55 cm), but at d_c = 0 only 17.5
+    # of the 3000 points touch its walls, with no grip (1000: 5.1, 0 N); 193 / 231 s against 134 / 124 s.
     num_points: int = 1000
     """robot hand surface points (the point set)"""
     human_points: int = 1000
@@ -191,8 +195,16 @@ class Args:
     """weight of the controls' second differences (per frame^2, m / rad)"""
     w_limit: float = 10.0
     """weight of squared joint-range violations of the raw controls (projected into the ranges anyway)"""
+    # At 10 the term is a few thousandths of the object term (0.05-0.1): 50 points 2 cm deep add 2e-4. Measured, Shadow,
+    # transfer seed 0, final row rot deg / trans cm, 10 -> 1e3 / 1e4 / 1e5: DexMV 50:110 42.3 / 4.32 -> 40.9 / 1.78
+    # (rows 7-8 carry the bottle to the last frame, 15 deg / 1.6-2.0 cm; row 9 to frame 52) / 16.8 / 19.4 / 12.6 / 19.3
+    # (the robot point set 2.0 / 0.8 mm deep instead of 19.9, and no grip from row 7 on), TACO 20:80 31.4 / 10.85 ->
+    # 33.6 / 11.49 / 31.0 / 11.42 / 35.0 / 11.23. In MuJoCo at 1e3 (residual + sampling MPC, quickstart.sh's commands)
+    # DexMV 5.39 deg / 0.82 cm / 57.1 mm, S2 -> 12.35 / 1.15 / 56.1, S3; TACO 2.18 / 0.69 / 24.8, S1 -> 2.21 / 0.98 /
+    # 24.6, S2.
     w_pen: float = 10.0
-    """weight of the mean squared penetration depth [m] of hand points inside the object"""
+    """weight of the mean squared penetration depth [m] of hand points inside the object (the squares summed over
+    the points that penetrate, divided by all --num-points: small next to the object term at this weight)"""
     w_act: float = 1.0
     """weight of the squared per-point offsets alpha * a [m] (the point set stays near its hand)"""
     # Measured: root acceleration robot point set -> final row 17 -> 45 mm/frame^2 (DexMV 50:110 Shadow), 32 -> 62 (TACO

@@ -141,6 +141,11 @@ class Args:
     judge); 3: 32 / 30 % and 30 / 35 %, worst -18 / 1 %; stage 3 ~10 % longer"""
     grad_norm: str = "unit"
     """per-window gradient normalisation of the world-model fit: unit (norm 1 for every window) | clip (norm <= 1)"""
+    # Measured, not kept (session 33): the learning rate falling along a cosine to 0.1 of it within each fit. On the
+    # 3 held-out buffer rollouts the fit's loss fell further (DexMV EyeSight MuJoCo, iterations 1 / 2: 3.39 / 2.66 ->
+    # 2.18 / 1.76), but on the 24 held-out rollouts 7 real-clip rows (b32's transfers, seed 0; TACO EyeSight PyBullet
+    # not run) cut rot / trans 22.2 / 22.9 % on average at a constant rate against 21.6 / 24.6 % with the decay, and
+    # both cuts were >= 30 % on 1 row either way.
     lr: float = 3e-3
     """RAdam learning rate of the residual networks (seed 1e-4: in this budget it barely moves them, outputs stay
     ~1 % of m g; 1e-3 cut the held-out DexMV error by 26 % / 9 % where 3e-3 cuts it by 30 % / 31 %)"""
