@@ -196,12 +196,13 @@ class Args:
     w_limit: float = 10.0
     """weight of squared joint-range violations of the raw controls (projected into the ranges anyway)"""
     # At 10 the term is a few thousandths of the object term (0.05-0.1): 50 points 2 cm deep add 2e-4. Measured, Shadow,
-    # transfer seed 0, final row rot deg / trans cm, 10 -> 1e3 / 1e4 / 1e5: DexMV 50:110 42.3 / 4.32 -> 40.9 / 1.78
-    # (rows 7-8 carry the bottle to the last frame, 15 deg / 1.6-2.0 cm; row 9 to frame 52) / 16.8 / 19.4 / 12.6 / 19.3
-    # (the robot point set 2.0 / 0.8 mm deep instead of 19.9, and no grip from row 7 on), TACO 20:80 31.4 / 10.85 ->
-    # 33.6 / 11.49 / 31.0 / 11.42 / 35.0 / 11.23. In MuJoCo at 1e3 (residual + sampling MPC, quickstart.sh's commands)
-    # DexMV 5.39 deg / 0.82 cm / 57.1 mm, S2 -> 12.35 / 1.15 / 56.1, S3; TACO 2.18 / 0.69 / 24.8, S1 -> 2.21 / 0.98 /
-    # 24.6, S2.
+    # final row rot deg / trans cm, 10 -> 1e3 / 1e4 / 1e5 at transfer seed 0: DexMV 50:110 42.3 / 4.32 -> 40.9 / 1.78
+    # (rows 7-8 carry the bottle to the last frame, 15 deg / 1.6-2.0 cm) / 16.8 / 19.4 / 12.6 / 19.3 (the robot point
+    # set 2.0 / 0.8 mm deep instead of 19.9, and no grip from row 7 on), TACO 20:80 31.4 / 10.85 -> 33.6 / 11.49 / 31.0
+    # / 11.42 / 35.0 / 11.23. At 1e3 the final row keeps DexMV's bottle on transfer seeds 1 / 2 too (15.4 / 18.96, 9.5 /
+    # 19.65 -> 29.5 / 5.56, 42.5 / 3.14), but in MuJoCo (residual + sampling MPC, quickstart.sh's commands) DexMV seeds
+    # 0 / 1 / 2 went from 5.39 / 0.82, 9.82 / 0.87, 8.82 / 1.22, S2 on all three, to 12.35 / 1.15 S3, 5.17 / 0.62 S2,
+    # 13.15 / 0.90 S3, and TACO seed 0 from 2.18 / 0.69 S1 to 2.21 / 0.98 S2, so 10 stays.
     w_pen: float = 10.0
     """weight of the mean squared penetration depth [m] of hand points inside the object (the squares summed over
     the points that penetrate, divided by all --num-points: small next to the object term at this weight)"""
