@@ -169,6 +169,13 @@ class Args:
     # --max-stiffening 1.5) DexMV seeds 0 / 1 / 2 32.0 / 1.53 -> 13.0 / 1.66, 19.3 / 1.85 -> 27.7 / 2.71, 37.9 / 1.57 ->
     # 9.9 / 1.03 (held to the last frame; mean 29.7 / 1.65 -> 16.9 / 1.80), TACO 52.0 / 7.11 (session 22 without: 56.3 /
     # 6.96).
+    # Measured and not kept (session 34): a cross-entropy search over the knot offsets (windows of 2 knots in turn,
+    # candidates spread 5 mm / 0.03 rad root, 0.05 rad fingers, kept only where the whole clip's loss falls), Shadow,
+    # transfer seed 0, on the finished transfer's final row (32 candidates x 4 iterations a window, 145 s): DexMV 50:110
+    # 42.3 / 4.32 -> 20.0 / 1.85 (held to the last frame), TACO 20:80 31.4 / 10.85 -> 24.0 / 9.94 (no grip: the thin
+    # walls, --contact-skin). Where the final row had already lost the bottle (DexMV seeds 1 / 2, 18.96 / 19.65 cm)
+    # 18.31 / 19.30. In every row of the curriculum (16 x 3 a window, from the window before the loss): DexMV seed 0
+    # 44.1 / 3.75, seed 1 11.1 / 19.30, for 666 / 510 s against 124 / 112.
     horizon_step: int = 0
     """growing horizon for the curriculum rows' control optimisation: where a row's starting controls lose the object
     from frame L on (lost_frame), the object term first covers frames [0, L + this many), then [0, L' + this many) with

@@ -149,6 +149,18 @@ class Args:
     lr: float = 3e-3
     """RAdam learning rate of the residual networks (seed 1e-4: in this budget it barely moves them, outputs stay
     ~1 % of m g; 1e-3 cut the held-out DexMV error by 26 % / 9 % where 3e-3 cuts it by 30 % / 31 %)"""
+    # Measured (session 34), the 8 real-clip rows on b32's transfers x residual seeds 0, 1 (16 runs), rot / trans cut
+    # %, transfer -> target: mean 29.0 / 26.1 -> 35.5 / 28.2, both >= 30 % on 4 -> 7 of 16 (rotation cut higher on 12
+    # of 16); e.g. DexMV Shadow MuJoCo seed 0 14.1 / 4.2 -> 31.8 / 13.4, DexMV EyeSight MuJoCo seed 1 4.5 / 11.7 ->
+    # 31.2 / 31.4, but TACO Shadow PyBullet seed 1 12.2 / 12.8 -> 1.0 / 0.5. Downstream (quickstart.sh's residual +
+    # sampling MPC, Shadow, MuJoCo, transfer seeds 0 / 1 / 2, deg / cm): DexMV 5.39 / 0.82 S2, 9.82 / 0.87 S2, 8.82 /
+    # 1.22 S2 -> 4.43 / 0.59 S2, 4.14 / 0.84 S3, 10.48 / 1.41 S3; TACO 2.18 / 0.69 S1, 2.55 / 0.85 S1, 1.94 / 0.78 S1 ->
+    # 2.30 / 0.70 S1, 2.47 / 0.85 S2, 1.94 / 0.78 S1. Mean errors a little lower (5.12 / 0.87 -> 4.29 / 0.86), but a
+    # lower success level on 3 of 6 clips and the same on 3, so transfer stays the default.
+    quasi_mass: Literal["transfer", "target"] = "transfer"
+    """the quasi simulator's object mass in stage 3: transfer (transfer.pt's identified S: the curriculum's
+    identification moves it, DexMV bottle 0.13 kg against the scene's 0.28) | target (the target scene's object mass,
+    the inertia scaled with it, damping kept): a better world model (the cut figures above), not a better tracker"""
     lr_S: float = 0.0
     """learning rate of the quasi simulator's parameters S (log-space) to identify them with the residual (seed);
     0 keeps transfer.pt's S: measured on the DexMV clip, 1e-2 made the held-out 10-frame error worse (40 -> 50 deg)"""
@@ -1983,6 +1995,10 @@ def build_stage3(transfer: dict, hand, demo, sim: TargetSim, args: Args) -> Stag
                      contact_smoothing=float(targs.get("contact_smoothing", qt.Args.contact_smoothing)),
                      contact_skin=float(targs.get("contact_skin", 0.0)))  # older files: made without one
     qs.set_S({k: torch.as_tensor(v, dtype=torch.float64) for k, v in transfer["S"].items()})
+    if args.quasi_mass == "target":
+        S = qs.S()
+        ratio = sim.object_mass / float(S["mass"])
+        qs.set_S(dict(S, mass=S["mass"] * ratio, inertia_diag=S["inertia_diag"] * ratio))
     cfg = replace(args.residual, **SEED_RESIDUAL) if args.seed_sizes else args.residual
     residual = ResidualPhysics(cfg, float(qs.S()["mass"].detach()) * 9.81).double()
     actuated = qt.hand_actuated_joints(hand)

@@ -323,6 +323,23 @@ def test_stage3_keeps_a_lying_cylinder_at_rest_on_the_stages_table(hand):
     assert float(rt._quat_err(out["quat"], out["quat"][:1].expand(11, 4))[1].max()) < 0.5
 
 
+def test_stage3_quasi_mass_is_the_target_scenes(hand):
+    """--quasi-mass target gives stage 3's quasi simulator the target scene's object mass, the inertia scaled with it
+    (same shape, same damping); transfer keeps transfer.pt's identified S."""
+    tr = push_transfer(hand)
+    demo = rt.demo_of(tr, "push")
+    sim = rt.build_target_sim(hand, demo, "mujoco", q0=tr["robot_qpos"][0].numpy(), object_mass=0.5)
+    S0 = {k: v.double() for k, v in tr["S"].items()}
+    kept = rt.build_stage3(tr, hand, demo, sim, rt.Args(quasi_mass="transfer")).qs.S()
+    moved = rt.build_stage3(tr, hand, demo, sim, rt.Args(quasi_mass="target")).qs.S()
+    for k in S0:
+        assert torch.allclose(kept[k], S0[k], rtol=1e-6)
+    assert float(moved["mass"]) == pytest.approx(sim.object_mass, rel=1e-9) and sim.object_mass == pytest.approx(0.5)
+    ratio = sim.object_mass / float(S0["mass"])
+    assert torch.allclose(moved["inertia_diag"], S0["inertia_diag"] * ratio, rtol=1e-6)
+    assert torch.allclose(moved["lin_damping"], S0["lin_damping"]) and abs(ratio - 1) > 0.5
+
+
 def test_teacher_forcing_restarts_from_the_buffer(hand):
     """world_model_loss with reset_every k is the frame-weighted mean of free rollouts of k frames, each starting from
     the buffer's state; 0 is one free rollout through the window; and the restarts change the loss where the quasi sim
