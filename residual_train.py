@@ -149,10 +149,11 @@ class Args:
     lr: float = 3e-3
     """RAdam learning rate of the residual networks (seed 1e-4: in this budget it barely moves them, outputs stay
     ~1 % of m g; 1e-3 cut the held-out DexMV error by 26 % / 9 % where 3e-3 cuts it by 30 % / 31 %)"""
-    # Measured (session 34), the 8 real-clip rows on b32's transfers x residual seeds 0, 1 (16 runs), rot / trans cut
-    # %, transfer -> target: mean 29.0 / 26.1 -> 35.5 / 28.2, both >= 30 % on 4 -> 7 of 16 (rotation cut higher on 12
-    # of 16); e.g. DexMV Shadow MuJoCo seed 0 14.1 / 4.2 -> 31.8 / 13.4, DexMV EyeSight MuJoCo seed 1 4.5 / 11.7 ->
-    # 31.2 / 31.4, but TACO Shadow PyBullet seed 1 12.2 / 12.8 -> 1.0 / 0.5. Downstream (quickstart.sh's residual +
+    # Measured (session 34), the 8 real-clip rows on b32's transfers x residual seeds 0, 1, 2 (24 runs), rot / trans
+    # cut %, transfer -> target: mean 28.1 / 26.1 -> 34.2 / 27.7, both >= 30 % on 6 -> 10 of 24 (2 / 2 / 2 -> 3 / 4 / 3
+    # of 8 rows per seed; rotation cut higher on 17 of 24, translation on 11); e.g. DexMV Shadow MuJoCo seed 0 14.1 /
+    # 4.2 -> 31.8 / 13.4, DexMV EyeSight MuJoCo seed 1 4.5 / 11.7 -> 31.2 / 31.4, but TACO Shadow PyBullet seed 1 12.2 /
+    # 12.8 -> 1.0 / 0.5. Downstream (quickstart.sh's residual +
     # sampling MPC, Shadow, MuJoCo, transfer seeds 0 / 1 / 2, deg / cm): DexMV 5.39 / 0.82 S2, 9.82 / 0.87 S2, 8.82 /
     # 1.22 S2 -> 4.43 / 0.59 S2, 4.14 / 0.84 S3, 10.48 / 1.41 S3; TACO 2.18 / 0.69 S1, 2.55 / 0.85 S1, 1.94 / 0.78 S1 ->
     # 2.30 / 0.70 S1, 2.47 / 0.85 S2, 1.94 / 0.78 S1. Mean errors a little lower (5.12 / 0.87 -> 4.29 / 0.86), but a
